@@ -25,12 +25,13 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from labelgen.errors import LabelgenError
 from labelgen.geometry import ProjectionParams
 
 __all__ = ["Config", "ConfigError", "load_config", "config_hash", "dump_toml"]
 
 
-class ConfigError(ValueError):
+class ConfigError(LabelgenError, ValueError):
     """A configuration value is unknown, of the wrong type or inconsistent; names the key."""
 
 

@@ -1,6 +1,6 @@
 """The error base class of labelgen (a leaf module: nothing of labelgen is imported here).
 
-Public: :class:`LabelgenError`, :class:`BuildFolderError`, :class:`StorageError`,
+Public: :class:`LabelgenError`, :class:`ConfigError`. :class:`BuildFolderError`, :class:`StorageError`,
 :func:`os_error_message`.
 
 Every user-facing error derives from :class:`LabelgenError`; its message is one line that names
@@ -89,3 +89,11 @@ class StorageError(LabelgenError, OSError):
     def from_os_error(cls, exc: OSError, path: str | os.PathLike[str] | None = None) -> StorageError:
         """The :class:`StorageError` for ``exc`` (raise it ``from exc``), worded by :func:`os_error_message`."""
         return cls(os_error_message(exc, path), errno=exc.errno, path=path if path is not None else exc.filename)
+
+
+class ConfigError(LabelgenError, ValueError):
+    """A configuration value is unknown, of the wrong type or inconsistent; names the key.
+
+    Raised by :mod:`labelgen.config` and :mod:`labelgen.thresholds` (re-exported as
+    ``labelgen.config.ConfigError``); a ``ValueError`` too, for callers that catch that.
+    """

@@ -44,6 +44,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from labelgen.errors import LabelgenError
 from labelgen.geometry import inv_T, unproject_depth
 from labelgen.manifests.codec import CodecError, decode_depth_png16
 from labelgen.manifests.manifest import load_manifest
@@ -72,7 +73,7 @@ _FILTER_ALIASES = {"cameras": "camera", "scenes": "scene"}
 _BLOB_CACHE_ENTRIES = 8  # (shard, row group, column) chunks kept; a clip touches a few groups
 
 
-class ReaderError(ValueError):
+class ReaderError(LabelgenError, ValueError):
     """A build folder, shard or row cannot be read as asked; the message names the file and the fix."""
 
 

@@ -34,6 +34,7 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from labelgen.errors import LabelgenError
 from labelgen.geometry import inv_T, unproject_depth
 from labelgen.manifests.codec import CodecError, decode_depth_png16
 from labelgen.manifests.schema import METRIC_COLUMNS
@@ -64,7 +65,7 @@ VIZ_HINT = (
 )
 
 
-class InspectError(ValueError):
+class InspectError(LabelgenError, ValueError):
     """The requested scene/frame/camera does not exist, or a file cannot be read; names it."""
 
 

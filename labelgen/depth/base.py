@@ -14,8 +14,10 @@ from typing import Protocol
 
 import numpy as np
 
+from labelgen.errors import LabelgenError
 
-class DepthModelError(RuntimeError):
+
+class DepthModelError(LabelgenError, RuntimeError):
     """A model failed on one sample (bad output, wrong shape...). Recorded per row, never fatal."""
 
 

@@ -36,6 +36,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10 only
     import tomli as tomllib
 
+from labelgen.errors import LabelgenError
+
 __all__ = [
     "SPEC_KEYS",
     "ModelLoadError",
@@ -64,11 +66,12 @@ SPEC_KEYS = (
 OUTPUT_KINDS = ("depth", "disparity")
 
 
-class ModelSpecError(ValueError):
-    """A model spec (TOML file or dict) has an unknown key, a wrong type or an impossible value."""
+class ModelSpecError(LabelgenError, ValueError):
+    """The model description (the ``--model`` string, ``--device``, the batch size, a spec TOML file
+    or dict) has an unknown key, a wrong type or an impossible value; names it and what is accepted."""
 
 
-class ModelLoadError(RuntimeError):
+class ModelLoadError(LabelgenError, RuntimeError):
     """Weights are missing, unreadable or do not fit the spec. Fatal: the build cannot start."""
 
 

@@ -11,13 +11,15 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from labelgen.errors import LabelgenError
+
 __all__ = ["DEPTH_SCALE", "MAX_DEPTH_M", "encode_depth_png16", "decode_depth_png16", "CodecError"]
 
 DEPTH_SCALE = 256.0
 MAX_DEPTH_M = 65535.0 / DEPTH_SCALE
 
 
-class CodecError(ValueError):
+class CodecError(LabelgenError, ValueError):
     """A depth blob does not decode."""
 
 
