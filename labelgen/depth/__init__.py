@@ -59,7 +59,7 @@ def load_model(
     "cpu" or "cuda". ``moge:PATH`` calls ``labelgen.depth.moge.MoGeModel(PATH, device=..., [batch_size=...])``.
     """
     if not isinstance(model, str) or not model.strip():
-        raise ValueError(f"--model must be a non-empty string; accepted forms: {_forms()}")
+        raise ModelSpecError(f"--model must be a non-empty string; accepted forms: {_forms()}")
     model = model.strip()
     prefix, sep, rest = model.partition(":")
     # Only a word of 2+ letters before ':' is a scheme; "C:\\x.onnx" and "/data/a:b/x.onnx" are paths.
@@ -67,9 +67,9 @@ def load_model(
 
     if model.lower() == "sim":
         if model_spec is not None:
-            raise ValueError("model 'sim' takes no model spec; drop --model-spec")
+            raise ModelSpecError("model 'sim' takes no model spec; drop --model-spec")
         if dataset_root is None:
-            raise ValueError(
+            raise ModelSpecError(
                 "model 'sim' needs the dataset root (it reads the synthetic world's ground truth); pass --root"
             )
         try:
@@ -86,7 +86,7 @@ def load_model(
 
     if scheme in ("onnx", "torchscript", "moge"):
         if not rest:
-            raise ValueError(f"--model {model!r} is missing the path after '{scheme}:'; accepted forms: {_forms()}")
+            raise ModelSpecError(f"--model {model!r} is missing the path after '{scheme}:'; accepted forms: {_forms()}")
         path = rest
     elif scheme == "":  # a plain path: dispatch on the suffix
         path = model
@@ -96,9 +96,9 @@ def load_model(
         elif suffix in _TORCHSCRIPT_SUFFIXES:
             scheme = "torchscript"
         else:
-            raise ValueError(f"--model {model!r}: cannot tell the backend from the name; accepted forms: {_forms()}")
+            raise ModelSpecError(f"--model {model!r}: cannot tell the backend from the name; accepted forms: {_forms()}")
     else:
-        raise ValueError(f"--model {model!r}: unknown scheme '{scheme}:'; accepted forms: {_forms()}")
+        raise ModelSpecError(f"--model {model!r}: unknown scheme '{scheme}:'; accepted forms: {_forms()}")
 
     if scheme == "onnx":
         from labelgen.depth.onnx_backend import OnnxDepthModel
@@ -110,7 +110,7 @@ def load_model(
         return TorchScriptDepthModel(path, spec=model_spec, batch_size=batch_size, device=device)
 
     if model_spec is not None:
-        raise ValueError("moge models take no model spec (MoGe's preprocessing is fixed); drop --model-spec")
+        raise ModelSpecError("moge models take no model spec (MoGe's preprocessing is fixed); drop --model-spec")
     try:
         from labelgen.depth.moge import MoGeModel
     except ImportError as e:
@@ -132,7 +132,7 @@ def _load_python_model(target: str, model: str, **kwargs: Any) -> DepthModel:
 
     module_name, sep, attr = target.rpartition(":")
     if not sep or not module_name or not attr:
-        raise ValueError(
+        raise ModelSpecError(
             f"--model {model!r}: expected python:package.module:factory (a callable returning a DepthModel)"
         )
     try:

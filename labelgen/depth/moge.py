@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, validate_output
-from labelgen.depth.spec import ModelLoadError, sha256_file
+from labelgen.depth.spec import ModelLoadError, ModelSpecError, sha256_file
 
 __all__ = ["MoGeModel", "fov_x_degrees", "from_virtual", "needs_resampling", "to_virtual", "virtual_pinhole"]
 
@@ -171,12 +171,12 @@ class MoGeModel:
         from labelgen.depth.torchscript_backend import resolve_torch_device
 
         if not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+            raise ModelSpecError(f"batch_size must be a positive integer, got {batch_size!r}")
         if not (isinstance(resolution_level, int) and 0 <= resolution_level <= 9):
-            raise ValueError(f"resolution_level must be an integer 0..9 (MoGe's range), got {resolution_level!r}")
+            raise ModelSpecError(f"resolution_level must be an integer 0..9 (MoGe's range), got {resolution_level!r}")
         self.device = resolve_torch_device(device)
         if fp16 and not self.device.startswith("cuda"):
-            raise ValueError("fp16=True needs a CUDA device (MoGe's float16 autocast); use fp16=False on CPU")
+            raise ModelSpecError("fp16=True needs a CUDA device (MoGe's float16 autocast); use fp16=False on CPU")
         self.batch_size = batch_size
         self.fp16 = bool(fp16)
         self.resolution_level = resolution_level

@@ -37,7 +37,7 @@ def default_providers(device: str = "auto") -> list[str]:
             )
         return ["CUDAExecutionProvider", "CPUExecutionProvider"]
     if device != "auto":
-        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {device!r}")
+        raise ModelSpecError(f"device must be 'auto', 'cpu' or 'cuda', got {device!r}")
     return (
         ["CUDAExecutionProvider", "CPUExecutionProvider"]
         if "CUDAExecutionProvider" in available

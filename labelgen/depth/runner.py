@@ -25,7 +25,7 @@ import numpy as np
 
 from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, validate_output
 from labelgen.depth.resize import dynamic_input_size, resize_depth, resize_image, resize_mask
-from labelgen.depth.spec import ModelLoadError, ModelSpec, resolve_spec, sha256_file
+from labelgen.depth.spec import ModelLoadError, ModelSpec, ModelSpecError, resolve_spec, sha256_file
 
 __all__ = ["DEFAULT_BATCH_SIZE", "BatchedDepthRunner"]
 
@@ -73,7 +73,7 @@ class BatchedDepthRunner(ABC):
         self.path = _check_weights_file(Path(path), self.backend)
         self.spec = resolve_spec(self.path, spec)
         if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+            raise ModelSpecError(f"batch_size must be a positive integer, got {batch_size!r}")
         self.batch_size = batch_size or self.spec.batch_size or DEFAULT_BATCH_SIZE
         self.fixed_batch = None
 

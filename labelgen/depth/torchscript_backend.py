@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.depth.runner import BatchedDepthRunner
-from labelgen.depth.spec import ModelLoadError, ModelSpec
+from labelgen.depth.spec import ModelLoadError, ModelSpec, ModelSpecError
 
 __all__ = ["TorchScriptDepthModel", "resolve_torch_device"]
 
@@ -31,7 +31,7 @@ def resolve_torch_device(device: str = "cpu") -> str:
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ModelLoadError(f"device {device!r} asked for, but torch sees no CUDA GPU; use --device cpu")
     if device != "cpu" and not device.startswith("cuda"):
-        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda[:i]', got {device!r}")
+        raise ModelSpecError(f"device must be 'auto', 'cpu' or 'cuda[:i]', got {device!r}")
     return device
 
 
