@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
+from labelgen.errors import BuildFolderError, ConfigError
 from labelgen.filters.rules import RULE_INPUTS, evaluate, thresholds_for
 from labelgen.manifests.shards import META_KEY
 
@@ -80,19 +81,19 @@ def parse_drop(items: list[str] | tuple[str, ...]) -> dict[str, float | str]:
     for item in items:
         m = re.fullmatch(r"\s*([A-Za-z_0-9]+)\s*=\s*(.+?)\s*", item)
         if not m:
-            raise ValueError(f"--drop {item!r}: expected METRIC=PERCENT, e.g. abs_rel=5%")
+            raise ConfigError(f"--drop {item!r}: expected METRIC=PERCENT, e.g. abs_rel=5%")
         name, value = m.group(1), m.group(2)
         if name not in METRIC_BOUNDS:
-            raise ValueError(f"--drop {item!r}: unknown metric {name!r}; calibratable: {', '.join(METRIC_BOUNDS)}")
+            raise ConfigError(f"--drop {item!r}: unknown metric {name!r}; calibratable: {', '.join(METRIC_BOUNDS)}")
         if value.lower() == KEEP:
             out[name] = KEEP
             continue
         try:
             p = float(value.rstrip("%"))
         except ValueError:
-            raise ValueError(f"--drop {item!r}: {value!r} is not a percentage (e.g. 5% or 2.5) or 'keep'") from None
+            raise ConfigError(f"--drop {item!r}: {value!r} is not a percentage (e.g. 5% or 2.5) or 'keep'") from None
         if not 0.0 <= p <= 100.0:
-            raise ValueError(f"--drop {item!r}: the percentage must be between 0 and 100")
+            raise ConfigError(f"--drop {item!r}: the percentage must be between 0 and 100")
         out[name] = p
     return out
 
@@ -119,12 +120,12 @@ def load_build_metrics(out: Path) -> BuildMetrics:
         pf = pq.ParquetFile(path)
         raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
         if raw is None:
-            raise ValueError(f"{path}: not a labelgen shard (no 'labelgen' key in the Parquet metadata)")
+            raise BuildFolderError(f"{path}: not a labelgen shard (no 'labelgen' key in the Parquet metadata)")
         meta = json.loads(raw)
         if dataset is None:
             dataset, config = meta.get("dataset"), meta.get("config") or {}
         elif meta.get("dataset") != dataset:
-            raise ValueError(f"{path}: shard of dataset {meta.get('dataset')!r} in a build of {dataset!r}")
+            raise BuildFolderError(f"{path}: shard of dataset {meta.get('dataset')!r} in a build of {dataset!r}")
         table = pq.read_table(path, columns=[*RULE_INPUTS, "error"])
         ok = np.asarray([e is None for e in table.column("error").to_pylist()], dtype=bool)
         for k in RULE_INPUTS:

@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from labelgen.config import Config, config_from_dict, config_hash, dump_toml
+from labelgen.errors import BuildFolderError
 from labelgen.filters.rules import RULE_INPUTS, evaluate, thresholds_for
 from labelgen.manifests.manifest import build_manifest, load_manifest, write_manifest
 from labelgen.manifests.shards import META_KEY, clean_stale_temporaries, write_parquet_atomic
@@ -39,7 +40,7 @@ def _verdict_columns(table: pa.Table, thresholds: dict[str, float], path: Path) 
     metrics = {k: table.column(k).to_pylist() for k in RULE_INPUTS}
     missing = np.asarray([v is None for v in metrics["lidar_points"]], dtype=bool) & ~errors
     if missing.any():
-        raise ValueError(
+        raise BuildFolderError(
             f"{path}: {int(missing.sum())} rows without an error have no metric columns (the shard was built "
             "before labelgen computed metrics); rebuild it with `labelgen build ... --overwrite`"
         )
@@ -73,11 +74,11 @@ def refilter_shard(path: Path, cfg: Config, dataset: str | None = None) -> dict[
     pf = pq.ParquetFile(path)
     raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
     if raw is None:
-        raise ValueError(f"{path}: not a labelgen shard (no 'labelgen' key in the Parquet metadata)")
+        raise BuildFolderError(f"{path}: not a labelgen shard (no 'labelgen' key in the Parquet metadata)")
     meta = json.loads(raw)
     shard_dataset = meta.get("dataset")
     if dataset is not None and shard_dataset is not None and dataset != shard_dataset:
-        raise ValueError(
+        raise BuildFolderError(
             f"{path}: shard holds dataset {shard_dataset!r} but --dataset is {dataset!r}; "
             f"pass --dataset {shard_dataset}"
         )
@@ -110,7 +111,7 @@ def refilter_shard(path: Path, cfg: Config, dataset: str | None = None) -> dict[
 def refilter_build(out: Path, cfg: Config, dataset: str | None = None) -> str:
     """Re-apply ``cfg.filter`` to every shard of the build in ``out``; returns a one-line summary.
 
-    Raises ``FileNotFoundError`` when ``out`` has no shards and ``ValueError`` for a shard of another
+    Raises ``FileNotFoundError`` when ``out`` has no shards and :class:`~labelgen.errors.BuildFolderError` (a ``ValueError``) for a shard of another
     dataset or one without metric columns (before anything is rewritten for that shard).
     """
     out = Path(out)
