@@ -24,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from labelgen import __version__
+from labelgen.errors import BuildFolderError
 from labelgen.manifests.schema import CODEC, SCHEMA_VERSION, shard_schema
 
 __all__ = [
@@ -137,7 +138,7 @@ def read_shard_info(path: Path) -> ShardInfo:
     pf = pq.ParquetFile(path)
     raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
     if raw is None:
-        raise ValueError(f"{path}: not a labelgen shard (no 'labelgen' key in the Parquet metadata)")
+        raise BuildFolderError(f"{path}: not a labelgen shard (no 'labelgen' key in the Parquet metadata)")
     return ShardInfo(path=Path(path), meta=json.loads(raw), rows=pf.metadata.num_rows)
 
 
