@@ -1,6 +1,6 @@
 """``--executor ray``: scenes spread over a Ray cluster, one loaded depth model per actor.
 
-Public: :func:`run_scenes_ray`, :func:`retryable_errors`.
+Public: :func:`run_scenes_ray`, :func:`retryable_errors`, :class:`RayExecutorError`.
 
 Install with the ``ray`` extra (``pip install 'labelgen[ray]'``). The driver is ``run_build``: it
 selects scenes, skips current shards (so a killed driver resumes on rerun) and writes the manifest;
@@ -31,16 +31,22 @@ import time
 from pathlib import Path
 from typing import Any
 
+from labelgen.errors import LabelgenError
 from labelgen.executors import BuildRequest, SceneResult, _is_current, build_scene_task
 from labelgen.manifests.shards import read_shard_info, shard_path
 from labelgen.types import Scene
 
-__all__ = ["run_scenes_ray", "retryable_errors"]
+__all__ = ["run_scenes_ray", "retryable_errors", "RayExecutorError"]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_MAX_ATTEMPTS = 3
 _POLL_S = 0.25
+
+
+class RayExecutorError(LabelgenError, RuntimeError):
+    """Ray is not installed, or the cluster cannot run the build (a worker cannot open the dataset
+    or the model at the paths the driver sees); the message says what to install or make reachable."""
 
 
 def retryable_errors() -> tuple[type[BaseException], ...]:
@@ -131,7 +137,7 @@ def run_scenes_ray(
     try:
         import ray
     except ImportError as e:
-        raise RuntimeError("--executor ray needs Ray: pip install 'labelgen[ray]' (or pip install 'ray>=2.9')") from e
+        raise RayExecutorError("--executor ray needs Ray: pip install 'labelgen[ray]' (or pip install 'ray>=2.9')") from e
     if max_attempts < 1:
         raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
     if not todo:
@@ -183,7 +189,7 @@ def _run(ray, req, todo, cfg_hash, bar, num_actors, max_attempts, gpus_per_actor
         try:
             info[slot] = ray.get(ready)
         except Exception as e:  # noqa: BLE001 - re-raised with what to fix
-            raise RuntimeError(
+            raise RayExecutorError(
                 f"ray: a SceneWorker could not open the adapter/model on its node ({type(e).__name__}: "
                 f"{_first_line(e)}); the dataset root {req.root} and the model {req.model} must be reachable at the "
                 "same paths on every node, with labelgen and its model packages installed"
