@@ -137,7 +137,9 @@ def run_scenes_ray(
     try:
         import ray
     except ImportError as e:
-        raise RayExecutorError("--executor ray needs Ray: pip install 'labelgen[ray]' (or pip install 'ray>=2.9')") from e
+        raise RayExecutorError(
+            "--executor ray needs Ray: pip install 'labelgen[ray]' (or pip install 'ray>=2.9')"
+        ) from e
     if max_attempts < 1:
         raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
     if not todo:
