@@ -61,6 +61,13 @@ class Frame:
     ``load_points`` returns LiDAR points (N, 3) float64 in the world frame, after sweep
     aggregation and ego-motion compensation. It is lazy so that a broken LiDAR file becomes a
     per-frame error, not a failure to enumerate the scene; it raises an error naming the file.
+
+    ``T_world_ego`` is the frame's own ego pose (4x4 float64, ego -> world) at the LiDAR/keyframe
+    timestamp -- the reference pose of the frame, whereas each ``Camera.T_world_ego`` is the pose
+    at that camera's timestamp. Datasets without a separate LiDAR pose use the pose of the
+    keyframe/LiDAR timestamp they have. ``None`` only when the adapter cannot know it (e.g. broken
+    pose records; ``warnings`` then says why and ``load_points`` raises). ``warnings`` lists
+    per-frame oddities found while reading the metadata (one line each) that do not stop labelling.
     """
 
     scene: str
@@ -68,7 +75,16 @@ class Frame:
     timestamp_us: int
     cameras: list[Camera]
     load_points: Callable[[], np.ndarray]
+    T_world_ego: np.ndarray | None
+    warnings: list[str] = field(default_factory=list)
     meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.T_world_ego is not None:
+            T = np.asarray(self.T_world_ego, dtype=np.float64)
+            if T.shape != (4, 4):
+                raise ValueError(f"Frame.T_world_ego must be a 4x4 matrix, got shape {T.shape}")
+            self.T_world_ego = T
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 Public: :class:`DdadAdapter` (registered as ``"ddad"``), :func:`parse_dgp_timestamp`,
 :func:`load_point_cloud_npz`, :func:`dgp_pose`, :data:`SPLIT_IDS`, :data:`DEFAULT_CAMERAS`.
 
-What it produces (see ``/work/shared/FORMATS.md`` section 5):
+What it produces:
 
 * Dataset JSON: ``version`` names it (a file name such as ``ddad.json`` / ``ddad_test.json``, or a
   version such as ``"1.0"`` for ``scene_dataset_v1.0.json``); by default ``ddad.json`` if present,
@@ -23,6 +23,9 @@ What it produces (see ``/work/shared/FORMATS.md`` section 5):
   = sensor -> vehicle (``T_vehicle_sensor``). So ``T_ego_cam = T_vehicle_cam`` and
   ``T_world_ego = pose_WC · inv(T_vehicle_cam)`` (the vehicle pose at the camera time), and LiDAR
   world points = ``pose_WS · p_S``; projection is then exactly dgp's ``inv(pose_WC) · pose_WS``.
+  ``Frame.T_world_ego`` = the vehicle pose at the LiDAR time, ``pose_WS · inv(T_vehicle_lidar)``
+  (DDAD's LiDAR extrinsic is the identity, so this is the LiDAR datum pose); a sample without
+  LiDAR (test split) uses its first camera's vehicle pose and says so in ``Frame.warnings``.
   As in dgp, a missing or all-zero quaternion is the identity.
 * Intrinsics ``fx, fy, cx, cy`` (``skew`` ignored, as dgp); distortion (OpenCV k1, k2, p1, p2, k3)
   only when the calibration carries non-zero fields (DDAD's images are undistorted: ``None``).
@@ -31,6 +34,8 @@ What it produces (see ``/work/shared/FORMATS.md`` section 5):
   if the 17-digit file stem were µs; the stem actually counts units of 1e-7 s (10 Hz spacing,
   year 2019), so ``timestamp_us = value // 10`` (sub-µs truncated). If a datum has no timestamp
   the file stem is used.
+* Options (:class:`DdadAdapter.Options`): ``stride``, ``cameras``, ``lidar``. Data identity: the
+  content of the dataset JSON, of the selected scenes' JSON files and of their calibration JSONs.
 * Sensor files are read lazily: a missing ``.npz`` or image raises :class:`DatasetError` naming
   the file from ``Frame.load_points`` / ``Camera.read_bytes``; other frames and scenes go on.
 """
@@ -42,12 +47,13 @@ import json
 import posixpath
 import re
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any, ClassVar
 
 import numpy as np
 
-from labelgen.adapters import Adapter, DatasetError, parse_stride, register, resolve_inside
+from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register, resolve_inside
 from labelgen.geometry import inv_T, make_T, quat_to_rot, transform_points
 from labelgen.types import Camera, Frame, Scene
 
@@ -176,9 +182,7 @@ class DdadAdapter(Adapter):
         root: folder with the dataset JSON (``ddad.json`` or ``scene_dataset_v*.json``) and scene folders.
         version: dataset JSON file name or version (see module docstring); default: discover.
         split: ``train``/``val``/``test``/``train_overfit`` or a split id; default: all present.
-        stride: keep every ``stride``-th sample (5 -> 2 Hz).
-        cameras: camera datum names to use (case-insensitive); default the six DDAD cameras.
-        lidar: LiDAR datum name (case-insensitive), default ``lidar``.
+        options: :class:`DdadAdapter.Options`.
     """
 
     name: ClassVar[str] = "ddad"
@@ -188,20 +192,21 @@ class DdadAdapter(Adapter):
         "point_cloud/LIDAR/*.npz, rgb/CAMERA_0X/*"
     )
 
+    @dataclass(frozen=True)
+    class Options:
+        stride: int = option(5, "keep every stride-th sample (5 = 10 Hz -> 2 Hz)", min=1)
+        cameras: tuple[str, ...] = option(
+            DEFAULT_CAMERAS, "camera datum names to use, in this order (case-insensitive; missing ones are skipped)"
+        )
+        lidar: str = option("lidar", "LiDAR datum name (case-insensitive); else the sample's first point cloud")
+
     def __init__(
-        self,
-        root: str | Path,
-        version: str | None = None,
-        split: str | None = None,
-        stride: int = 5,
-        cameras: tuple[str, ...] | list[str] = DEFAULT_CAMERAS,
-        lidar: str = "lidar",
-        **options: object,
+        self, root: str | Path, version: str | None = None, split: str | None = None, options: Options | None = None
     ) -> None:
-        super().__init__(root, version, split, **options)
-        self.stride = parse_stride("ddad", stride)
-        self.cameras = tuple(c.lower() for c in cameras)
-        self.lidar = lidar.lower()
+        super().__init__(root, version, split, options)
+        self.stride: int = self.options.stride
+        self.cameras: tuple[str, ...] = tuple(c.lower() for c in self.options.cameras)
+        self.lidar: str = self.options.lidar.lower()
         self.dataset_json = self._find_dataset_json()
         self._scene_files: dict[str, tuple[str, str]] | None = None  # id -> (relative json path, split)
         self._calib_cache: dict[Path, dict[str, tuple[dict, np.ndarray]]] = {}
@@ -259,6 +264,20 @@ class DdadAdapter(Adapter):
 
     def scenes(self) -> list[Scene]:
         return [Scene(sid, self.name, split) for sid, (_, split) in self._scenes_index().items()]
+
+    def _identity_files(self, digest: IdentityDigest) -> None:
+        """The dataset JSON, the selected scenes' JSONs and their calibration JSONs, by content."""
+        digest.add_content(self.dataset_json)
+        for rel, _ in self._scenes_index().values():
+            try:
+                scene_path = resolve_inside(self.root, rel, "scene JSON")
+            except DatasetError:  # frames() of that scene reports it
+                digest.add_value(f"scene outside the root: {rel}", rel)
+                continue
+            digest.add_content(scene_path)
+            calib_dir = scene_path.parent / "calibration"
+            for path in sorted(calib_dir.glob("*.json")) if calib_dir.is_dir() else []:
+                digest.add_content(path)
 
     # -- calibration -------------------------------------------------------------------------
 
@@ -337,6 +356,19 @@ class DdadAdapter(Adapter):
         # the configured LiDAR, else the sample's only/first point cloud
         lidar = clouds.get(self.lidar, next(iter(clouds.values()), None))
         cameras = [self._camera(images[c], calib, scene_dir, where) for c in self.cameras if c in images]
+        warnings: list[str] = []
+        if lidar is not None:
+            pc = lidar["datum"]["point_cloud"]
+            lidar_name = str((lidar.get("id") or {}).get("name", ""))
+            pose_WS = dgp_pose(pc.get("pose"), f"{where} {lidar_name} pose")
+            T_vehicle_lidar = calib.get(lidar_name.lower(), ({}, np.eye(4)))[1]
+            T_world_ego: np.ndarray | None = pose_WS @ inv_T(T_vehicle_lidar)
+        elif cameras:
+            T_world_ego = cameras[0].T_world_ego.copy()
+            warnings.append(f"no point_cloud datum: frame pose taken from camera {cameras[0].name}")
+        else:
+            T_world_ego = None
+            warnings.append("no point_cloud datum and no selected camera: no frame pose")
         ts = sample.get("id", {}).get("timestamp")
         if ts is not None:
             t_us = self._timestamp(ts, where)
@@ -350,6 +382,8 @@ class DdadAdapter(Adapter):
             timestamp_us=t_us,
             cameras=cameras,
             load_points=self._points_loader(lidar, scene_dir, where),
+            T_world_ego=T_world_ego,
+            warnings=warnings,
             meta={"sample_index": pos},
         )
 

@@ -4,7 +4,7 @@ Public: :class:`KittiAdapter` (registered as ``"kitti"``), :func:`read_calib_fil
 :func:`load_calibration` (-> :class:`KittiCalibration`), :func:`oxts_poses`,
 :func:`parse_timestamp_ns`, :func:`load_velodyne`.
 
-What it produces (see ``/work/shared/FORMATS.md`` section 3):
+What it produces:
 
 * One :class:`~labelgen.types.Scene` per drive folder ``<root>/<date>/<date>_drive_<n>_sync/``;
   ``id`` = the folder name (e.g. ``2011_09_26_drive_0901_sync``), ``split`` = the ``split``
@@ -18,7 +18,8 @@ What it produces (see ``/work/shared/FORMATS.md`` section 3):
   2 Hz = file numbers ``n`` with ``n % stride == 0`` (``stride=5`` at 10 Hz); a grid frame that is
   missing is skipped, not replaced by a neighbour, so the grid stays aligned in time.
   ``Frame.index = n // stride``; ``Frame.meta["frame_number"] = n``.
-* Ego frame = the OXTS IMU frame. ``T_world_ego`` = pykitti's ``T_w_imu``: Mercator with earth
+* Ego frame = the OXTS IMU frame. ``T_world_ego`` (of the frame and of its cameras: KITTI is
+  synchronised at the trigger, so there is one pose per frame number) = pykitti's ``T_w_imu``: Mercator with earth
   radius 6378137 m and scale ``cos(lat0)``, translation relative to the origin packet, rotation
   ``Rz(yaw) Ry(pitch) Rx(roll)``. Scale and origin come from the **first OXTS file of the drive**
   (smallest file number), whatever frames are selected, so poses do not depend on ``stride`` or on
@@ -40,6 +41,10 @@ What it produces (see ``/work/shared/FORMATS.md`` section 3):
 * Timestamps: ``timestamps.txt`` lines ``YYYY-MM-DD HH:MM:SS.fffffffff`` (ns, no time zone;
   read as UTC) -> integer µs (truncated). ``Frame.timestamp_us`` = the first camera's.
 
+Options (:class:`KittiAdapter.Options`): ``stride``, ``cameras``, ``convention``. Data identity:
+the content of each date's three calibration files, of every drive's ``timestamps*.txt`` and OXTS
+text files, and the names and sizes of the drives' image and Velodyne files.
+
 Calibration rotations are given with 7 digits and are orthonormal only to ~1e-7; they are
 projected onto the nearest rotation (SVD) so that rigid inverses downstream are exact; this moves
 pixels by < 1e-4 px.
@@ -52,11 +57,11 @@ import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 
-from labelgen.adapters import Adapter, DatasetError, parse_stride, register
+from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register
 from labelgen.geometry import inv_T, make_T, transform_points
 from labelgen.types import Camera, Frame, Scene
 
@@ -78,6 +83,7 @@ _CALIB_FILES = ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_v
 _LIDAR_STREAM = "velodyne_points"
 _OXTS_STREAM = "oxts"
 DEFAULT_CAMERAS = ("image_02", "image_03")
+CAMERA_STREAMS = ("image_00", "image_01", "image_02", "image_03")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -347,9 +353,7 @@ class KittiAdapter(Adapter):
         root: folder holding ``<date>/`` folders (each with the three calib files and drive folders).
         version: unused.
         split: label written into :class:`Scene` (default ``"all"``).
-        stride: keep file numbers ``n % stride == 0`` (5 -> 2 Hz from 10 Hz; 1 = every frame).
-        cameras: camera streams to use (default ``("image_02", "image_03")``; missing ones are skipped).
-        convention: ``"devkit"`` (default, exact ``P_rect`` camera) or ``"pykitti"`` (x baseline only).
+        options: :class:`KittiAdapter.Options`.
     """
 
     name: ClassVar[str] = "kitti"
@@ -361,25 +365,23 @@ class KittiAdapter(Adapter):
         "<date>/<date>_drive_<n>_sync/{image_02,image_03,velodyne_points,oxts}/{data/,timestamps.txt}"
     )
 
+    @dataclass(frozen=True)
+    class Options:
+        stride: int = option(5, "keep file numbers n with n % stride == 0 (5 = 10 Hz -> 2 Hz; 1 = every frame)", min=1)
+        cameras: tuple[str, ...] = option(
+            DEFAULT_CAMERAS, "camera streams to use, in this order (missing ones are skipped)", choices=CAMERA_STREAMS
+        )
+        convention: Literal["devkit", "pykitti"] = option(
+            "devkit", "camera model: devkit = the exact P_rect camera, pykitti = x baseline only"
+        )
+
     def __init__(
-        self,
-        root: str | Path,
-        version: str | None = None,
-        split: str | None = None,
-        stride: int = 5,
-        cameras: tuple[str, ...] | list[str] = DEFAULT_CAMERAS,
-        convention: str = "devkit",
-        **options: object,
+        self, root: str | Path, version: str | None = None, split: str | None = None, options: Options | None = None
     ) -> None:
-        super().__init__(root, version, split, **options)
-        if convention not in ("devkit", "pykitti"):
-            raise ValueError(f"convention must be 'devkit' or 'pykitti', got {convention!r}")
-        bad = [c for c in cameras if not re.fullmatch(r"image_0[0-3]", c)]
-        if bad:
-            raise ValueError(f"unknown KITTI camera stream(s) {bad}; use image_00..image_03")
-        self.stride = parse_stride("kitti", stride)
-        self.cameras = tuple(cameras)
-        self.convention = convention
+        super().__init__(root, version, split, options)
+        self.stride: int = self.options.stride
+        self.cameras: tuple[str, ...] = self.options.cameras
+        self.convention: str = self.options.convention
         self._calib: dict[str, KittiCalibration] = {}
 
     # -- discovery ---------------------------------------------------------------------------
@@ -410,6 +412,20 @@ class KittiAdapter(Adapter):
             ts = cam_ts[c]
             common = {n for n in common if n < len(ts) and ts[n] is not None}
         return _Drive(path.parent.name, path, cams, files, cam_ts, sorted(common))
+
+    def _identity_files(self, digest: IdentityDigest) -> None:
+        """Calibration, timestamps and OXTS by content; image and Velodyne files by name and size."""
+        for drive in self._drive_dirs():
+            for name in _CALIB_FILES:
+                digest.add_content(drive.parent / name)
+            for stream in sorted(p for p in drive.iterdir() if p.is_dir()):
+                for ts in sorted(stream.glob("timestamps*.txt")):
+                    digest.add_content(ts)
+                for path in sorted((stream / "data").glob("*")) if (stream / "data").is_dir() else []:
+                    if stream.name == _OXTS_STREAM:
+                        digest.add_content(path)
+                    else:
+                        digest.add_listing(path)
 
     def _selected(self, drive: _Drive) -> list[int]:
         return [n for n in drive.numbers if n % self.stride == 0]
@@ -492,6 +508,7 @@ class KittiAdapter(Adapter):
                 timestamp_us=cameras[0].timestamp_us,
                 cameras=cameras,
                 load_points=self._points_loader(drive.files[_LIDAR_STREAM][n], T_w_imu @ T_imu_velo),
+                T_world_ego=T_w_imu.copy(),
                 meta={"frame_number": n, "date": drive.date},
             )
 

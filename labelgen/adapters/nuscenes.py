@@ -5,7 +5,7 @@ Public: :class:`NuScenesAdapter` (registered as ``"nuscenes"``), with
 :meth:`NuScenesAdapter.lidar_points` (world points plus per-point time lag of one LiDAR
 sample_data and its previous sweeps).
 
-What it produces (see ``/work/shared/FORMATS.md`` section 1):
+What it produces:
 
 * One :class:`~labelgen.types.Scene` per ``scene`` record: ``id`` = scene name, ``split`` = the
   table folder (``v1.0-mini``, ``v1.0-trainval``...), ``num_frames`` = ``nbr_samples``.
@@ -16,6 +16,8 @@ What it produces (see ``/work/shared/FORMATS.md`` section 1):
 * ``T_ego_cam`` from the camera's ``calibrated_sensor``; ``T_world_ego`` from the ego_pose of the
   camera's own sample_data (the camera timestamp, as the devkit's ``map_pointcloud_to_image``);
   ``K`` = ``camera_intrinsic``; no distortion (nuScenes images are undistorted).
+  ``Frame.T_world_ego`` = the ego_pose of the keyframe ``LIDAR_TOP`` sample_data (the sample
+  timestamp), the frame's reference pose.
 * LiDAR: ``LIDAR_TOP`` ``.pcd.bin`` (5 float32 per point: x, y, z, intensity, ring). The
   keyframe sweep is transformed sensor -> ego(t_sweep) -> world with its own calibrated_sensor and
   ego_pose. With ``sweeps=K`` the K previous sweeps (``sample_data.prev``) are added, each with
@@ -29,6 +31,9 @@ is left untouched, so that it equals the input of the devkit's ``map_pointcloud_
 vehicle's own returns in front of each camera anyway). Note the devkit's multisweep loader also
 applies it to the keyframe; this adapter deliberately does not.
 
+Options (:class:`NuScenesAdapter.Options`): ``sweeps``, ``remove_close_m``. Data identity: the
+content of every ``*.json`` table of the version folder.
+
 Tables are parsed once per adapter instance and indexed by token; listing scenes reads only
 ``scene.json`` and ``sensor.json``. Sensor blobs are read lazily (``Frame.load_points``, ``Camera.read_bytes``), so
 a missing or truncated file is a per-frame / per-image :class:`DatasetError`, not a failure to
@@ -39,12 +44,13 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
-from labelgen.adapters import Adapter, DatasetError, register, resolve_inside
+from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register, resolve_inside
 from labelgen.geometry import make_T, quat_to_rot, transform_points
 from labelgen.types import Camera, Frame, Scene
 
@@ -106,35 +112,33 @@ class NuScenesAdapter(Adapter):
         root: the nuScenes root (contains ``samples/``, ``sweeps/`` and ``v1.0-*/``).
         version: table folder name, default ``v1.0-mini``.
         split: unused (nuScenes splits are scene lists, selected by the caller).
-        sweeps: number K of previous LiDAR sweeps aggregated with the keyframe (0 = keyframe only).
-        remove_close_m: square radius of the devkit's ``remove_close`` applied to previous sweeps
-            (0 disables); the keyframe sweep never gets it.
+        options: :class:`NuScenesAdapter.Options`.
     """
 
     name: ClassVar[str] = "nuscenes"
     description: ClassVar[str] = "nuScenes v1.0 (JSON tables): 2 Hz keyframes, 6 cameras 1600x900, LIDAR_TOP 20 Hz"
     needs: ClassVar[str] = "root with v1.0-<version>/*.json tables and the samples/ (and sweeps/ for sweeps>0) folders"
 
+    @dataclass(frozen=True)
+    class Options:
+        sweeps: int = option(0, "previous LiDAR sweeps aggregated with each keyframe (0 = keyframe only)", min=0)
+        remove_close_m: float = option(
+            1.0,
+            "square half-size (m) of the devkit's remove_close applied to previous sweeps in their sensor frame "
+            "(0 disables; the keyframe sweep never gets it)",
+            min=0.0,
+        )
+
     def __init__(
-        self,
-        root: str | Path,
-        version: str | None = None,
-        split: str | None = None,
-        sweeps: int = 0,
-        remove_close_m: float = 1.0,
-        **options: object,
+        self, root: str | Path, version: str | None = None, split: str | None = None, options: Options | None = None
     ) -> None:
         version = version or "v1.0-mini"
-        super().__init__(root, version, split, sweeps=sweeps, remove_close_m=remove_close_m, **options)
+        super().__init__(root, version, split, options)
         if not version.startswith("v1.0-") or "/" in version or "\\" in version:
             raise DatasetError(f"nuScenes version {version!r} is not a v1.0-* table folder name (e.g. v1.0-mini)")
-        if int(sweeps) < 0:
-            raise DatasetError(f"sweeps must be >= 0 (number of previous LiDAR sweeps), got {sweeps}")
-        if float(remove_close_m) < 0:
-            raise DatasetError(f"remove_close_m must be >= 0, got {remove_close_m}")
         self.version: str = version
-        self.sweeps = int(sweeps)
-        self.remove_close_m = float(remove_close_m)
+        self.sweeps: int = self.options.sweeps
+        self.remove_close_m: float = self.options.remove_close_m
         self.table_dir = self.root / version
         # Fail early, before any parsing, if a table is missing: the usual mistake is a wrong --root.
         for table in _TABLE_FIELDS:
@@ -143,6 +147,11 @@ class NuScenesAdapter(Adapter):
         self._scene_by_name: dict[str, dict] | None = None
         self._channel_of_cs: dict[str, tuple[str, str]] | None = None
         self._sample_index: dict[str, dict[str, str]] | None = None
+
+    def _identity_files(self, digest: IdentityDigest) -> None:
+        """Every JSON table of the version folder, by content."""
+        for path in sorted(self.table_dir.glob("*.json")):
+            digest.add_content(path)
 
     # ----------------------------------------------------------------------------------------
     # Tables
@@ -267,16 +276,23 @@ class NuScenesAdapter(Adapter):
             data = data_index.get(token, {})
             cameras = [self._camera(ch, data[ch]) for ch in channels if ch in data]
             lidar_token = data.get(LIDAR_CHANNEL)
-            meta = {"sample_token": token, "lidar_token": lidar_token, "sweeps": self.sweeps}
-            if lidar_token is not None:
-                meta["T_world_ego"] = self._lidar_ego_pose(lidar_token)
+            warnings: list[str] = []
+            T_world_ego = None
+            if lidar_token is None:
+                warnings.append(f"sample {token} has no keyframe {LIDAR_CHANNEL}: no frame ego pose, no LiDAR")
+            else:
+                T_world_ego = self._lidar_ego_pose(lidar_token)
+                if T_world_ego is None:
+                    warnings.append(f"{LIDAR_CHANNEL} sample_data {lidar_token}: ego_pose record missing or malformed")
             yield Frame(
                 scene=scene_id,
                 index=index,
                 timestamp_us=int(sample["timestamp"]),
                 cameras=cameras,
                 load_points=self._points_loader(lidar_token, token),
-                meta=meta,
+                T_world_ego=T_world_ego,
+                warnings=warnings,
+                meta={"sample_token": token, "lidar_token": lidar_token, "sweeps": self.sweeps},
             )
             index += 1
             token = sample["next"]

@@ -4,7 +4,7 @@ Public: :class:`OpenSceneAdapter` (registered as ``"openscene"``) with
 :meth:`~OpenSceneAdapter.scenes`, :meth:`~OpenSceneAdapter.frames`, :meth:`~OpenSceneAdapter.splits`;
 :data:`CAMERA_ORDER`; :func:`image_size` (width, height from a JPEG/PNG header).
 
-Layout (``/work/shared/FORMATS.md`` section 6)::
+Layout::
 
     root/meta_datas/<split>/<log>.pkl      (NAVSIM: root/navsim_logs/<split>/<log>.pkl)
     root/sensor_blobs/<split>/<log>/CAM_XX/<hex>.jpg
@@ -12,7 +12,7 @@ Layout (``/work/shared/FORMATS.md`` section 6)::
 
 What it produces:
 
-* Pickles are read with :func:`labelgen.safe_pickle.safe_load` (numpy arrays and builtin
+* Pickles are read with :func:`labelgen.adapters.safe_pickle.safe_load` (numpy arrays and builtin
   containers only; a pickle naming any other global is refused, nothing in it is executed).
 * Scenes: frames grouped by ``scene_token`` across all log pickles of the split (a frame without
   a token starts a new scene where ``frame_idx`` stops increasing). ``Scene.id`` = ``scene_name``
@@ -29,16 +29,21 @@ What it produces:
 * Pose: the pickle holds one ego pose per frame, at the LiDAR timestamp
   (``ego2global_translation`` + quaternion ``ego2global_rotation`` (w, x, y, z)). Camera times and
   camera-time poses are not in the pickle (images are within +-50 ms of the LiDAR), so projection is
-  static: every camera gets ``T_world_ego`` = that pose and ``timestamp_us`` = the frame timestamp
+  static: ``Frame.T_world_ego`` and every camera's ``T_world_ego`` = that pose and ``timestamp_us`` = the frame timestamp
   (``Camera.meta["static_pose"] = True``). At 10 m/s the resulting error is at most ~0.5 m along
   the motion; the exact image times exist only in nuPlan's ``.db`` files.
 * LiDAR: ``MergedPointCloud`` PCD (all five nuPlan LiDARs merged), read with
-  :func:`labelgen.pcd.read_pcd`. The points are already in the EGO frame (NAVSIM maintainer,
-  autonomousvision/navsim#71; NAVSIM never applies ``lidar2ego``), so world = ``ego2global`` @ p
+  :func:`labelgen.adapters.pcd.read_pcd`. The points are already in the EGO frame (as the NAVSIM
+  maintainers state; NAVSIM never applies ``lidar2ego``), so world = ``ego2global`` @ p
   and ``lidar2ego`` is *not* applied. It is checked to be ~identity (1 mm, 1 mrad); otherwise the
-  frame gets a warning in ``Frame.meta["warnings"]`` because the two sources disagree. Points
+  frame gets a warning in ``Frame.warnings`` because the two sources disagree. Points
   with a non-finite coordinate are dropped. ``lidar_path`` None (NAVSIM pickles) makes
   ``load_points`` raise a :class:`DatasetError` naming the frame token.
+
+Options (:class:`OpenSceneAdapter.Options`): ``cameras``, ``cache_logs``. There is no ``sweeps``
+option: OpenScene ships one merged cloud per 2 Hz frame and no intermediate sweeps. Data identity:
+name, size and content sha256 of every log pickle of the split (the sha256 is cached on disk by
+path, size and mtime, so a trainval split is hashed once).
 
 Every metadata path is resolved inside ``sensor_blobs/<split>`` (:func:`resolve_inside`);
 errors name the file (pickle, frame token, field) and the fix.
@@ -59,10 +64,19 @@ from typing import Any, BinaryIO, ClassVar
 
 import numpy as np
 
-from labelgen.adapters import Adapter, DatasetError, register, resolve_inside
+from labelgen.adapters import (
+    Adapter,
+    DatasetError,
+    IdentityDigest,
+    cache_dir,
+    file_sha256,
+    option,
+    register,
+    resolve_inside,
+)
+from labelgen.adapters.pcd import read_pcd
+from labelgen.adapters.safe_pickle import safe_load
 from labelgen.geometry import make_T, quat_to_rot, transform_points
-from labelgen.pcd import read_pcd
-from labelgen.safe_pickle import safe_load
 from labelgen.types import Camera, Frame, Scene
 
 __all__ = ["OpenSceneAdapter", "CAMERA_ORDER", "image_size"]
@@ -163,10 +177,7 @@ class OpenSceneAdapter(Adapter):
         version: unused (the layout is v1.1's; kept for the common adapter signature).
         split: split folder name (``mini``, ``trainval``, ``test``, ...); default: the only split
             present, else an error listing them.
-        cameras: optional subset of camera names (list or comma-separated string).
-        cache_logs: number of parsed log pickles kept in memory (LRU), default 8.
-        sweeps: accepted for the common build options; OpenScene ships one merged cloud per 2 Hz
-            frame and no intermediate sweeps, so a value > 0 is ignored with a logged warning.
+        options: :class:`OpenSceneAdapter.Options`.
     """
 
     name: ClassVar[str] = "openscene"
@@ -175,19 +186,17 @@ class OpenSceneAdapter(Adapter):
         "openscene-v1.1 root with meta_datas/<split>/*.pkl (or navsim_logs/<split>) and sensor_blobs/<split>/"
     )
 
+    @dataclass(frozen=True)
+    class Options:
+        cameras: tuple[str, ...] | None = option(
+            None, "cameras to use, e.g. CAM_F0,CAM_B0 (default: all in the pickle)"
+        )
+        cache_logs: int = option(8, "parsed log pickles kept in memory (LRU)", min=1)
+
     def __init__(
-        self,
-        root: str | Path,
-        version: str | None = None,
-        split: str | None = None,
-        cameras: str | list[str] | tuple[str, ...] | None = None,
-        cache_logs: int = 8,
-        sweeps: int = 0,
-        **options: object,
+        self, root: str | Path, version: str | None = None, split: str | None = None, options: Options | None = None
     ) -> None:
-        super().__init__(root, version, split, cameras=cameras, cache_logs=cache_logs, **options)
-        if int(sweeps) > 0:
-            log.warning("openscene: sweeps=%s ignored; the pickles reference one merged cloud per 2 Hz frame", sweeps)
+        super().__init__(root, version, split, options)
         available = self.splits()
         if not available:
             raise DatasetError(
@@ -210,12 +219,8 @@ class OpenSceneAdapter(Adapter):
                 f"{self.blobs} not found: the sensor blobs of split {split!r} are missing (download them next to "
                 f"{self.meta_dir.relative_to(self.root)})"
             )
-        if isinstance(cameras, str):
-            cameras = [c.strip() for c in cameras.split(",") if c.strip()]
-        self.cameras: tuple[str, ...] | None = tuple(cameras) if cameras else None
-        if int(cache_logs) < 1:
-            raise DatasetError(f"cache_logs must be >= 1, got {cache_logs}")
-        self.cache_logs = int(cache_logs)
+        self.cameras: tuple[str, ...] | None = self.options.cameras
+        self.cache_logs: int = self.options.cache_logs
         self.log_paths: list[Path] = sorted(self.meta_dir.glob("*.pkl"))
         self._cache: OrderedDict[int, list[dict]] = OrderedDict()
         self._scenes: dict[str, _SceneEntry] | None = None
@@ -261,8 +266,7 @@ class OpenSceneAdapter(Adapter):
             {"v": _INDEX_VERSION, "dir": str(self.meta_dir.resolve()), "logs": stamp, "cameras": self.cameras},
             sort_keys=True,
         )
-        base = Path(os.environ.get("LABELGEN_CACHE_DIR") or Path.home() / ".cache" / "labelgen")
-        return base / f"openscene-index-{hashlib.sha256(key.encode()).hexdigest()[:24]}.json"
+        return cache_dir() / f"openscene-index-{hashlib.sha256(key.encode()).hexdigest()[:24]}.json"
 
     def _index(self) -> dict[str, _SceneEntry]:
         """Scene id -> entry. Building it reads every log pickle of the split, which on trainval
@@ -308,7 +312,7 @@ class OpenSceneAdapter(Adapter):
                 token = info.get("scene_token")
                 fidx = info.get("frame_idx")
                 if not token:
-                    # No token: a scene ends where frame_idx stops increasing (FORMATS 6.3).
+                    # No token: a scene ends where frame_idx stops increasing.
                     if prev_idx is None or fidx is None or int(fidx) <= prev_idx:
                         run += 1
                     token = f"{path.stem}#{run}"
@@ -345,6 +349,42 @@ class OpenSceneAdapter(Adapter):
         if self.cameras is not None:
             present = [c for c in present if c in self.cameras]
         return present
+
+    def _identity_files(self, digest: IdentityDigest) -> None:
+        """Every log pickle of the split: name, size and content sha256 (cached on disk)."""
+        cached = self._load_sha_cache()
+        changed = False
+        for path in self.log_paths:
+            st = path.stat()
+            key = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+            if key not in cached:
+                cached[key] = file_sha256(path)
+                changed = True
+            digest.add_listing(path)
+            digest.add_content(path, sha256=cached[key])
+        if changed:
+            self._store_sha_cache(cached)
+
+    @staticmethod
+    def _sha_cache_path() -> Path:
+        return cache_dir() / "openscene-pickle-sha256.json"
+
+    def _load_sha_cache(self) -> dict[str, str]:
+        try:
+            data = json.loads(self._sha_cache_path().read_text())
+            return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
+        except (OSError, ValueError):
+            return {}
+
+    def _store_sha_cache(self, cached: dict[str, str]) -> None:
+        path = self._sha_cache_path()
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+            tmp.write_text(json.dumps(cached, sort_keys=True))
+            os.replace(tmp, path)
+        except OSError as exc:  # a read-only home: the sha256 is just recomputed next time
+            log.info("openscene: pickle digests not cached (%s)", exc)
 
     # --------------------------------------------------------------------------------------------
     # Public API
@@ -431,7 +471,6 @@ class OpenSceneAdapter(Adapter):
             "map_location": info.get("map_location"),
             "lidar_path": lidar_rel,
             "pickle": str(pkl),
-            "warnings": warnings,
         }
         return Frame(
             scene=scene_id,
@@ -439,6 +478,8 @@ class OpenSceneAdapter(Adapter):
             timestamp_us=timestamp,
             cameras=cameras,
             load_points=self._points_loader(lidar_rel, T_world_ego, where),
+            T_world_ego=T_world_ego.copy(),
+            warnings=warnings,
             meta=meta,
         )
 

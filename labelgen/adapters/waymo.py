@@ -13,7 +13,7 @@ Public:
 * :meth:`WaymoAdapter.vehicle_poses` -- a segment's 10 Hz frame timestamps and poses
 * :data:`T_WAYMOCAM_OPENCV` -- OpenCV camera axes -> Waymo camera axes
 
-Layout (``../shared/FORMATS.md`` section 4): ``<dataset_dir>/<component>/<segment>.parquet`` for the
+Layout: ``<dataset_dir>/<component>/<segment>.parquet`` for the
 components ``camera_image``, ``camera_calibration``, ``lidar``, ``lidar_calibration``,
 ``lidar_pose`` and ``vehicle_pose``. ``dataset_dir`` is the root, or ``root/<split>`` when a split
 is given (the released bucket has ``training/``, ``validation/``, ``testing/`` above the tags).
@@ -33,6 +33,11 @@ Conventions turned into labelgen's here, so nothing downstream knows it reads Wa
 * LiDAR: all five range images (returns from the ``returns`` option) become world points; the TOP
   LiDAR's per-pixel poses remove the ego motion during the sweep.
 * 10 Hz -> 2 Hz: every ``stride``-th frame (default 5) of the segment's sorted frame timestamps.
+* ``Frame.T_world_ego`` = the frame's ``vehicle_pose`` (``world_from_vehicle``), also kept as
+  ``Frame.meta["T_world_vehicle"]``.
+* Options (:class:`WaymoAdapter.Options`): ``stride``, ``returns``, ``lasers``, ``cameras``,
+  ``rolling_shutter``. Data identity: names and sizes of the component Parquet files (a segment's
+  files are written once; their bytes are never read for it).
 
 Parquet is read by column and with a timestamp filter, so a segment's images are never loaded at
 once: camera metadata (no image column) is read once per segment, and a frame's JPEG bytes are
@@ -43,13 +48,14 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from labelgen.adapters import Adapter, DatasetError, parse_stride, register, resolve_inside
+from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register, resolve_inside
 from labelgen.geometry import distort_normalized, project_points
 from labelgen.types import Camera, Frame, Scene
 
@@ -112,7 +118,7 @@ _CAMERA_META_COLUMNS = [
 
 
 # --------------------------------------------------------------------------------------------
-# Range images -> points (pure functions, FORMATS.md 4.6)
+# Range images -> points (pure functions)
 # --------------------------------------------------------------------------------------------
 
 
@@ -239,7 +245,7 @@ def range_image_to_vehicle_points(
 
 
 # --------------------------------------------------------------------------------------------
-# Rolling shutter (FORMATS.md 4.5)
+# Rolling shutter
 # --------------------------------------------------------------------------------------------
 
 
@@ -402,20 +408,6 @@ def _range_image(table: pa.Table, row: int, prefix: str, path: Path, what: str) 
     return flat.reshape(dims)
 
 
-def _parse_returns(value: object) -> tuple[int, ...]:
-    if isinstance(value, str):
-        value = [v for v in value.replace(" ", "").split(",") if v]
-    if isinstance(value, int):
-        value = (value,)
-    try:
-        returns = tuple(sorted({int(v) for v in value}))  # type: ignore[union-attr]
-    except (TypeError, ValueError):
-        returns = ()
-    if not returns or any(r not in (1, 2) for r in returns):
-        raise DatasetError(f"waymo option returns={value!r}: use (1,) or (1, 2)")
-    return returns
-
-
 # --------------------------------------------------------------------------------------------
 # Adapter
 # --------------------------------------------------------------------------------------------
@@ -446,9 +438,8 @@ class _FrameImages:
 class WaymoAdapter(Adapter):
     """Waymo Open Dataset Perception v2: one Parquet per component per segment; scenes = segments.
 
-    Options: ``stride`` (default 5: 10 Hz -> 2 Hz), ``returns`` ((1,) or (1, 2)), ``lasers`` and
-    ``cameras`` (names to keep; default all), ``rolling_shutter`` (default true: LiDAR is projected
-    with the per-pixel readout time, :func:`project_rolling_shutter`; false: one pose per image).
+    Options: :class:`WaymoAdapter.Options` (``rolling_shutter`` true: LiDAR is projected with the
+    per-pixel readout time, :func:`project_rolling_shutter`; false: one pose per image).
     """
 
     name = "waymo"
@@ -458,24 +449,27 @@ class WaymoAdapter(Adapter):
         "lidar_pose/, vehicle_pose/ each holding <segment>.parquet"
     )
 
+    @dataclass(frozen=True)
+    class Options:
+        stride: int = option(5, "keep every stride-th frame of the segment (5 = 10 Hz -> 2 Hz)", min=1)
+        returns: tuple[int, ...] = option((1,), "range-image returns turned into points: [1] or [1, 2]", choices=(1, 2))
+        lasers: tuple[str, ...] | None = option(
+            None, "lasers to use (default: all)", choices=tuple(LASER_NAMES.values())
+        )
+        cameras: tuple[str, ...] | None = option(
+            None, "cameras to use (default: all)", choices=tuple(CAMERA_NAMES.values())
+        )
+        rolling_shutter: bool = option(True, "project LiDAR with each pixel's readout time (false: one pose per image)")
+
     def __init__(
-        self,
-        root: str | Path,
-        version: str | None = None,
-        split: str | None = None,
-        stride: int | str = 5,
-        returns: object = (1,),
-        lasers: Sequence[str] | str | None = None,
-        cameras: Sequence[str] | str | None = None,
-        rolling_shutter: bool | str = True,
-        **options: object,
+        self, root: str | Path, version: str | None = None, split: str | None = None, options: Options | None = None
     ) -> None:
-        super().__init__(root, version, split, **options)
-        self.rolling_shutter = str(rolling_shutter).lower() not in ("false", "0", "no", "off", "global")
-        self.stride = parse_stride("waymo", stride)
-        self.returns = _parse_returns(returns)
-        self.lasers = self._name_set(lasers, LASER_NAMES, "lasers")
-        self.cameras = self._name_set(cameras, CAMERA_NAMES, "cameras")
+        super().__init__(root, version, split, options)
+        self.rolling_shutter: bool = self.options.rolling_shutter
+        self.stride: int = self.options.stride
+        self.returns: tuple[int, ...] = tuple(sorted(set(self.options.returns)))
+        self.lasers: frozenset[str] | None = None if self.options.lasers is None else frozenset(self.options.lasers)
+        self.cameras: frozenset[str] | None = None if self.options.cameras is None else frozenset(self.options.cameras)
         self.dataset_dir = resolve_inside(self.root, split, "split") if split else self.root
         if not (self.dataset_dir / "vehicle_pose").is_dir():
             found = [s for s in KNOWN_SPLITS if (self.dataset_dir / s / "vehicle_pose").is_dir()]
@@ -491,21 +485,17 @@ class WaymoAdapter(Adapter):
         else:
             self.split_name = "unknown"
 
-    @staticmethod
-    def _name_set(value: Sequence[str] | str | None, names: dict[int, str], what: str) -> frozenset[str] | None:
-        if value is None:
-            return None
-        items = value.split(",") if isinstance(value, str) else list(value)
-        chosen = frozenset(str(v).strip().upper() for v in items if str(v).strip())
-        unknown = chosen - set(names.values())
-        if unknown:
-            raise DatasetError(f"waymo option {what}: unknown name(s) {sorted(unknown)}; known: {list(names.values())}")
-        return chosen
-
     # ---- paths -------------------------------------------------------------------------------
 
     def _path(self, component: str, segment: str) -> Path:
         return resolve_inside(self.dataset_dir, f"{component}/{segment}.parquet", f"{component} file")
+
+    def _identity_files(self, digest: IdentityDigest) -> None:
+        """Names and sizes of every component Parquet file (relative to the root, split included)."""
+        for component in COMPONENTS:
+            folder = self.dataset_dir / component
+            for path in sorted(folder.glob("*.parquet")) if folder.is_dir() else []:
+                digest.add_listing(path)
 
     # ---- scenes ------------------------------------------------------------------------------
 
@@ -576,6 +566,7 @@ class WaymoAdapter(Adapter):
                 timestamp_us=ts,
                 cameras=cameras,
                 load_points=self._points_loader(scene_id, ts, T_world_vehicle),
+                T_world_ego=T_world_vehicle.copy(),
                 meta={"frame_timestamp_micros": ts, "T_world_vehicle": T_world_vehicle, "dataset": self.name},
             )
 
