@@ -25,15 +25,16 @@ from labelgen import align
 from labelgen.adapters import Adapter
 from labelgen.config import Config
 from labelgen.depth.base import DepthInput, DepthModel, DepthModelError, DepthOutput, validate_output
-from labelgen.filters import judge
+from labelgen.filters.metrics import compute_metrics
 from labelgen.geometry import lidar_depth_image, sparse_depth_from_pixels
 from labelgen.manifests.codec import encode_depth_png16
+from labelgen.manifests.records import Alignment, ImageGeometry, ImageIdentity, ImageRecord, Metrics
 from labelgen.types import Camera, Frame, Scene
 
 __all__ = ["process_scene", "label_image", "PendingImage", "decode_image", "align_depth"]
 
 ProgressFn = Callable[[int], None]
-_RELEASED: dict[str, Any] = {}
+_RELEASED: Any = object()
 
 
 def _finish_threads() -> int:
@@ -55,7 +56,7 @@ def _finish_threads() -> int:
 class PendingImage:
     """An image whose inputs are ready and that waits for the model."""
 
-    row: dict[str, Any]
+    record: ImageRecord
     image: np.ndarray  # (H, W, 3) uint8 RGB
     lidar_depth: np.ndarray  # (H, W) float32, 0 = none
     camera: Camera
@@ -73,40 +74,32 @@ def decode_image(data: bytes, camera: Camera) -> np.ndarray:
     return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
 
 
-def _base_row(scene: Scene, frame: Frame, camera: Camera) -> dict[str, Any]:
-    return {
-        "dataset": scene.dataset,
-        "split": scene.split,
-        "scene": scene.id,
-        "frame_index": int(frame.index),
-        "timestamp_us": int(camera.timestamp_us),
-        "camera": camera.name,
-        "image_path": camera.image_path,
-        "width": int(camera.width),
-        "height": int(camera.height),
-        "K": np.asarray(camera.K, dtype=np.float64).reshape(9).tolist(),
-        "distortion": None if camera.distortion is None else np.asarray(camera.distortion, np.float64).ravel().tolist(),
-        "T_ego_cam": np.asarray(camera.T_ego_cam, dtype=np.float64).reshape(16).tolist(),
-        "T_world_ego": np.asarray(camera.T_world_ego, dtype=np.float64).reshape(16).tolist(),
-        "depth": None,
-        "lidar_depth": None,
-        "scale": None,
-        "shift": None,
-        "points": None,
-        "residual": None,
-        "degenerate": None,
-        "accepted": False,
-        "reasons": [],
-        "patterns": [],
-        "error": None,
-        "image": None,
-        # Frame.meta["T_world_ego"]: the keyframe (LiDAR) ego pose, where the adapter provides it
-        "frame_T_world_ego": _pose16(frame.meta.get("T_world_ego")),
-    }
+def _base_record(scene: Scene, frame: Frame, camera: Camera) -> ImageRecord:
+    identity = ImageIdentity(
+        dataset=scene.dataset,
+        split=scene.split,
+        scene=scene.id,
+        frame_index=int(frame.index),
+        timestamp_us=int(camera.timestamp_us),
+        camera=camera.name,
+        image_path=camera.image_path,
+    )
+    geometry = ImageGeometry(
+        width=int(camera.width),
+        height=int(camera.height),
+        K=camera.K,
+        T_ego_cam=camera.T_ego_cam,
+        T_world_ego=camera.T_world_ego,
+        distortion=camera.distortion,
+        frame_T_world_ego=_frame_pose(frame),
+    )
+    return ImageRecord(identity=identity, geometry=geometry)
 
 
-def _pose16(T: Any) -> list[float] | None:
-    return None if T is None else np.asarray(T, dtype=np.float64).reshape(16).tolist()
+def _frame_pose(frame: Frame) -> Any:
+    """The frame's keyframe (LiDAR) ego pose."""
+    pose = getattr(frame, "T_world_ego", None)
+    return pose if pose is not None else frame.meta.get("T_world_ego")
 
 
 def align_depth(model_depth: np.ndarray, mask: np.ndarray, lidar_depth: np.ndarray, cfg: Config):
@@ -124,54 +117,44 @@ def align_depth(model_depth: np.ndarray, mask: np.ndarray, lidar_depth: np.ndarr
     return res, sel
 
 
-def label_image(pending: PendingImage, output: DepthOutput | DepthModelError, cfg: Config) -> dict[str, Any]:
-    """Finish one image: validate the model output, align, measure, judge, encode. Returns the row."""
-    row = pending.row
+def label_image(pending: PendingImage, output: DepthOutput | DepthModelError, cfg: Config) -> ImageRecord:
+    """Finish one image: validate the model output, align, measure, encode. Returns its record
+    (verdicts are decided per scene from the metrics, by the same code that re-judges)."""
+    rec = pending.record
     cam = pending.camera
     if isinstance(output, BaseException):
-        row["error"] = str(output)
-        return row
+        rec.error = str(output)
+        return rec
     try:
         out = validate_output(output, cam.height, cam.width, cam.image_path)
     except DepthModelError as exc:
-        row["error"] = str(exc)
-        return row
+        rec.error = str(exc)
+        return rec
     res, _ = align_depth(out.depth, out.mask, pending.lidar_depth, cfg)
-    row.update(
-        scale=_finite_or_none(res.scale),
-        shift=_finite_or_none(res.shift),
-        points=int(res.points),
-        residual=_finite_or_none(res.residual),
-        degenerate=bool(res.degenerate),
-    )
+    rec.alignment = Alignment.from_result(res)
     aligned = None
     if not res.degenerate:
         aligned = np.where(out.mask, res.scale * out.depth + res.shift, 0.0).astype(np.float32)
         aligned[aligned <= 0] = 0.0
-        row["depth"] = encode_depth_png16(aligned)
-    row.update(judge(pending, out, aligned, res, cfg))
-    return row
-
-
-def _finite_or_none(x: float) -> float | None:
-    x = float(x)
-    return x if np.isfinite(x) else None
+        rec.depth = encode_depth_png16(aligned)
+    rec.metrics = Metrics.from_mapping(compute_metrics(pending.image, pending.lidar_depth, out.mask, aligned))
+    return rec
 
 
 def _prepare(
     scene: Scene, frame: Frame, camera: Camera, points: np.ndarray | None, lidar_error: str | None, cfg: Config
-) -> PendingImage | dict[str, Any]:
-    """Read and project one camera; returns a PendingImage, or a finished error row."""
-    row = _base_row(scene, frame, camera)
+) -> PendingImage | ImageRecord:
+    """Read and project one camera; returns a PendingImage, or a finished error record."""
+    rec = _base_record(scene, frame, camera)
     if lidar_error is not None:
-        row["error"] = lidar_error
-        return row
+        rec.error = lidar_error
+        return rec
     try:
         data = camera.read_bytes()
         image = decode_image(data, camera)
     except Exception as exc:  # noqa: BLE001 - any failure of one image is recorded in its row
-        row["error"] = _message(exc, camera.image_path)
-        return row
+        rec.error = _message(exc, camera.image_path)
+        return rec
     params = cfg.projection.params()
     if camera.projector is not None:  # dataset-specific camera model (e.g. Waymo rolling shutter)
         u, v, z, _ = camera.projector(points, params.min_depth_m)
@@ -180,10 +163,10 @@ def _prepare(
         lidar = lidar_depth_image(
             points, camera.K, camera.T_world_cam, camera.width, camera.height, camera.distortion, params
         )
-    row["lidar_depth"] = encode_depth_png16(lidar, sparse=True)
+    rec.lidar_depth = encode_depth_png16(lidar, sparse=True)
     if cfg.output.embed_images:
-        row["image"] = bytes(data)
-    return PendingImage(row=row, image=image, lidar_depth=lidar, camera=camera)
+        rec.image = bytes(data)
+    return PendingImage(record=rec, image=image, lidar_depth=lidar, camera=camera)
 
 
 def _message(exc: BaseException, path: str) -> str:
@@ -209,7 +192,7 @@ def _predict_batch(model: DepthModel, batch: list[PendingImage]) -> list[DepthOu
     return list(outputs)
 
 
-def _label_batch(batch: list[PendingImage], outputs: Future, cfg: Config) -> list[dict[str, Any]]:
+def _label_batch(batch: list[PendingImage], outputs: Future, cfg: Config) -> list[ImageRecord]:
     return [label_image(p, o, cfg) for p, o in zip(batch, outputs.result())]
 
 
@@ -253,8 +236,8 @@ def _produce(adapter: Adapter, scene: Scene, cfg: Config, out: queue.Queue, stop
 
 def iter_scene_rows(
     adapter: Adapter, scene: Scene, model: DepthModel, cfg: Config, progress: ProgressFn | None = None
-) -> Iterator[dict[str, Any]]:
-    """Rows of one scene in (frame, camera) order; model calls are batched across frames.
+) -> Iterator[ImageRecord]:
+    """Records of one scene in (frame, camera) order; model calls are batched across frames.
 
     Three stages overlap so the model (the GPU) never waits for the CPU work around it:
 
@@ -279,7 +262,7 @@ def iter_scene_rows(
     n_finish = _finish_threads()
     finish_pool = ThreadPoolExecutor(max_workers=n_finish, thread_name_prefix="labelgen-finish")
     max_in_flight = n_finish + 2
-    slots: list[dict[str, Any] | None] = []  # output order; None = not finished yet
+    slots: list[ImageRecord | None] = []  # output order; None = not finished yet
     groups: dict[tuple[int, ...], list[tuple[int, PendingImage]]] = {}
     in_flight: deque[tuple[Future, list[int]]] = deque()
     emitted = 0
@@ -344,6 +327,6 @@ def iter_scene_rows(
 
 def process_scene(
     adapter: Adapter, scene: Scene, model: DepthModel, cfg: Config, progress: ProgressFn | None = None
-) -> list[dict[str, Any]]:
-    """All rows of one scene (see :func:`iter_scene_rows`)."""
+) -> list[ImageRecord]:
+    """All records of one scene (see :func:`iter_scene_rows`)."""
     return list(iter_scene_rows(adapter, scene, model, cfg, progress))

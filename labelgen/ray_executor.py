@@ -2,15 +2,15 @@
 
 Public: :func:`run_scenes_ray`, :func:`retryable_errors`, :class:`RayExecutorError`.
 
-Install with the ``ray`` extra (``pip install 'labelgen[ray]'``). The driver is ``run_build``: it
-selects scenes, skips current shards (so a killed driver resumes on rerun) and writes the manifest;
+Install with the ``ray`` extra (``pip install 'labelgen[ray]'``). The driver is
+:func:`labelgen.build.run_build`: it selects scenes, skips current shards (so a killed driver resumes on rerun) and writes the manifest;
 this module only labels the scenes still to do.
 
 Design:
 
 - A pool of ``SceneWorker`` actors, each holding one adapter and one depth model (loaded once, in
   ``warmup``), with ``num_gpus=1`` when the cluster has GPUs and ``num_cpus=1`` otherwise. An actor
-  labels a whole scene with :func:`labelgen.executors.build_scene_task`, so its shard is written to
+  labels a whole scene with :func:`labelgen.scene_task.build_scene_task`, so its shard is written to
   the shared output folder atomically, exactly as by the local executor (same rows, same bytes of
   content): a Ray build and a local build of the same input give identical shards.
 - One scene in flight per actor; the driver hands the next scene to whichever actor finishes.
@@ -32,9 +32,8 @@ from pathlib import Path
 from typing import Any
 
 from labelgen.errors import LabelgenError
-from labelgen.executors import BuildRequest, SceneResult, _is_current, build_scene_task
-from labelgen.manifests.shards import read_shard_info, shard_path
-from labelgen.types import Scene
+from labelgen.manifests.store import file_matches, read_record
+from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, build_scene_task
 
 __all__ = ["run_scenes_ray", "retryable_errors", "RayExecutorError"]
 
@@ -103,22 +102,21 @@ def _define_actors():
             import os
             import socket
 
-            from labelgen.executors import open_adapter, open_model
+            from labelgen.scene_task import open_adapter, open_model
 
             open_adapter(self.req)
             model = open_model(self.req)
             return {"pid": os.getpid(), "host": socket.gethostname(), "model": model.identity}
 
-        def build(self, scene: Scene, cfg_hash: str, progress: Any) -> SceneResult:
-            return build_scene_task(self.req, scene, cfg_hash, _ProgressSink(progress))
+        def build(self, job: SceneJob, progress: Any) -> SceneResult:
+            return build_scene_task(self.req, job, _ProgressSink(progress))
 
     return ProgressActor, SceneWorker
 
 
 def run_scenes_ray(
     req: BuildRequest,
-    todo: list[Scene],
-    cfg_hash: str,
+    todo: list[SceneJob],
     bar: Any = None,
     address: str | None = None,
     num_actors: int | None = None,
@@ -153,13 +151,13 @@ def run_scenes_ray(
         ray.init(address=address, **kwargs)
         started_here = True
     try:
-        return _run(ray, req, todo, cfg_hash, bar, num_actors, max_attempts, gpus_per_actor, cpus_per_actor)
+        return _run(ray, req, todo, bar, num_actors, max_attempts, gpus_per_actor, cpus_per_actor)
     finally:
         if started_here:
             ray.shutdown()
 
 
-def _run(ray, req, todo, cfg_hash, bar, num_actors, max_attempts, gpus_per_actor, cpus_per_actor) -> list[SceneResult]:
+def _run(ray, req, todo, bar, num_actors, max_attempts, gpus_per_actor, cpus_per_actor) -> list[SceneResult]:
     ProgressActor, SceneWorker = _define_actors()
     resources = ray.cluster_resources()
     cluster_gpus = int(resources.get("GPU", 0))
@@ -205,7 +203,7 @@ def _run(ray, req, todo, cfg_hash, bar, num_actors, max_attempts, gpus_per_actor
     def submit(slot: int) -> None:
         i = queue.pop()
         attempts[i] += 1
-        ref = actors[slot].build.remote(todo[i], cfg_hash, progress)
+        ref = actors[slot].build.remote(todo[i], progress)
         running[ref] = (i, slot)
 
     for slot in range(num_actors):
@@ -217,7 +215,7 @@ def _run(ray, req, todo, cfg_hash, bar, num_actors, max_attempts, gpus_per_actor
         _drain(ray, progress, bar)
         for ref in done:
             i, slot = running.pop(ref)
-            scene = todo[i]
+            scene = todo[i].scene
             try:
                 res = ray.get(ref)
                 res.attempts = attempts[i]
@@ -225,7 +223,7 @@ def _run(ray, req, todo, cfg_hash, bar, num_actors, max_attempts, gpus_per_actor
             except retryable as e:
                 dead_pid = info.get(slot, {}).get("pid")
                 log.warning("ray: actor died on scene %s (attempt %d): %s", scene.id, attempts[i], _first_line(e))
-                _remove_temporary(out, scene.id, dead_pid)
+                _remove_temporaries(out, dead_pid, info.get(slot, {}).get("host"))
                 # Replace the dead actor before anything else so the pool keeps its size.
                 try:
                     ray.kill(actors[slot], no_restart=True)
@@ -237,10 +235,10 @@ def _run(ray, req, todo, cfg_hash, bar, num_actors, max_attempts, gpus_per_actor
                 except Exception as e2:  # noqa: BLE001 - a node that cannot even start an actor
                     info.pop(slot, None)
                     log.warning("ray: replacement actor failed to start: %s", _first_line(e2))
-                path = shard_path(out, scene.id)
-                if path.exists() and _is_current(path, cfg_hash):
-                    # The dead actor finished the rename before dying: keep its shard, do not write it twice.
-                    results[i] = SceneResult(scene.id, "built", rows=read_shard_info(path).rows, attempts=attempts[i])
+                rec = read_record(out, scene.id)
+                if _is_done(out, rec, todo[i].label_meta.get("label_sha256")):
+                    # The dead actor wrote the scene's record before dying: keep it, do not write it twice.
+                    results[i] = SceneResult(scene.id, "built", rows=rec["shard"]["rows"], attempts=attempts[i])
                 elif attempts[i] < max_attempts:
                     queue.append(i)  # retried next, on the fresh actor
                 else:
@@ -265,7 +263,9 @@ def _run(ray, req, todo, cfg_hash, bar, num_actors, max_attempts, gpus_per_actor
                 submit(slot)
             except Exception as e:  # noqa: BLE001
                 for i in queue:
-                    results[i] = SceneResult(todo[i].id, "failed", message=f"no Ray worker available: {_first_line(e)}")
+                    results[i] = SceneResult(
+                        todo[i].scene.id, "failed", message=f"no Ray worker available: {_first_line(e)}"
+                    )
                 queue.clear()
     time.sleep(0.05)  # let the last fire-and-forget progress counts land
     _drain(ray, progress, bar)
@@ -284,13 +284,26 @@ def _drain(ray, progress, bar) -> None:
         bar.update(n)
 
 
-def _remove_temporary(out: Path, scene_id: str, pid: int | None) -> None:
-    """Delete the half-written shard temporary a dead actor left (write_shard names it by pid)."""
+def _is_done(out: Path, rec: dict | None, label_sha: str | None) -> bool:
+    return bool(
+        rec
+        and rec.get("status") == "built"
+        and rec.get("label_sha256") == label_sha
+        and file_matches(out, rec.get("shard"))
+        and file_matches(out, rec.get("verdicts"))
+    )
+
+
+def _remove_temporaries(out: Path, pid: int | None, host: str | None) -> None:
+    """Delete the half-written temporaries a dead actor left (temporaries are named by host and pid)."""
+    import re
+
     if pid is None:
         return
-    final = shard_path(out, scene_id)
-    tmp = final.with_name(f".{final.name}.tmp-{pid}")
-    tmp.unlink(missing_ok=True)
+    writer = f"{re.sub(r'[^A-Za-z0-9-]', '-', host or '')[:32]}-{pid}-"
+    for sub in ("shards", "verdicts", "records"):
+        for tmp in (out / sub).glob(f".*.tmp-{writer}*"):
+            tmp.unlink(missing_ok=True)
 
 
 def _first_line(e: BaseException) -> str:

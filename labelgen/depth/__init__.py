@@ -1,6 +1,6 @@
 """Depth model runners. Use :func:`load_model` to open a model from a spec string.
 
-Public: :func:`load_model`, :func:`model_identity_key`, :data:`MODEL_FORMS`, and re-exports
+Public: :func:`load_model`, :func:`model_fingerprint`, :func:`model_identity_key`, :data:`MODEL_FORMS`, and re-exports
 :class:`DepthInput`, :class:`DepthOutput`, :class:`DepthModel`, :class:`DepthModelError`,
 :class:`ModelSpec`, :class:`ModelSpecError`, :class:`ModelLoadError`.
 
@@ -27,6 +27,7 @@ __all__ = [
     "ModelSpec",
     "ModelSpecError",
     "load_model",
+    "model_fingerprint",
     "model_identity_key",
 ]
 
@@ -96,7 +97,9 @@ def load_model(
         elif suffix in _TORCHSCRIPT_SUFFIXES:
             scheme = "torchscript"
         else:
-            raise ModelSpecError(f"--model {model!r}: cannot tell the backend from the name; accepted forms: {_forms()}")
+            raise ModelSpecError(
+                f"--model {model!r}: cannot tell the backend from the name; accepted forms: {_forms()}"
+            )
     else:
         raise ModelSpecError(f"--model {model!r}: unknown scheme '{scheme}:'; accepted forms: {_forms()}")
 
@@ -122,6 +125,82 @@ def load_model(
     if batch_size is not None:
         kwargs["batch_size"] = batch_size
     return MoGeModel(path, **kwargs)
+
+
+def _parse(model: str) -> tuple[str, str]:
+    """(scheme, path-or-target) of a model string, as :func:`load_model` reads it."""
+    model = model.strip()
+    if model.lower() == "sim":
+        return "sim", ""
+    prefix, sep, rest = model.partition(":")
+    scheme = prefix.lower() if sep and re.fullmatch(r"[A-Za-z][A-Za-z0-9_+-]+", prefix) else ""
+    if scheme:
+        return scheme, rest
+    suffix = Path(model).suffix.lower()
+    if suffix == ".onnx":
+        return "onnx", model
+    if suffix in _TORCHSCRIPT_SUFFIXES:
+        return "torchscript", model
+    return "", model
+
+
+def model_fingerprint(
+    model: str, *, dataset_root: str | None = None, model_spec: str | None = None, load: Any = None
+) -> dict[str, Any]:
+    """What identifies a model's outputs, computed from its files without constructing the runtime.
+
+    * onnx / torchscript / moge: backend, weights file name and sha256, the spec as written (the
+      explicit ``model_spec`` or the sibling ``<stem>.toml``), and the sha256 of ONNX external-data
+      files (when the ``onnx`` package can list them);
+    * sim: backend, seed and a digest of the synthetic world's truth listing;
+    * ``python:module:factory``: ``factory.identity(dataset_root=, model_spec=)`` when the factory
+      has an ``identity`` attribute (a callable that must not load the model), otherwise the
+      identity of the loaded model (``load()`` is called, e.g. ``lambda: load_model(...)``).
+
+    Used for the label hash, so changing the weights or the spec rebuilds and moving them does not.
+    """
+    import hashlib
+
+    from labelgen.depth.spec import resolve_spec, sha256_file
+
+    scheme, rest = _parse(model)
+    if scheme == "sim":
+        truth = Path(dataset_root or ".") / "truth"
+        listing = sorted((p.name, p.stat().st_size) for p in truth.glob("*")) if truth.is_dir() else []
+        digest = hashlib.sha256(json.dumps(listing).encode()).hexdigest()
+        return {"backend": "sim", "seed": 0, "truth": digest}
+    if scheme == "python":
+        module_name, _, attr = rest.rpartition(":")
+        import importlib
+
+        try:
+            factory = getattr(importlib.import_module(module_name), attr, None)
+        except ImportError as e:
+            raise ModelLoadError(f"--model {model!r}: cannot import module {module_name!r} ({e})") from e
+        ident = getattr(factory, "identity", None)
+        if callable(ident):
+            out = ident(dataset_root=dataset_root, model_spec=model_spec)
+        else:
+            if load is None:
+                raise ModelLoadError(f"--model {model!r}: no identity() on the factory and no loader given")
+            out = load().identity
+        return json.loads(model_identity_key(dict(out)))
+    if scheme not in ("onnx", "torchscript", "moge"):
+        raise ValueError(f"--model {model!r}: cannot tell the backend from the name; accepted forms: {_forms()}")
+    path = Path(rest)
+    if not path.is_file():
+        raise ModelLoadError(f"{path}: {scheme} weights file not found; check the --model path")
+    out: dict[str, Any] = {"backend": scheme, "file": path.name, "sha256": sha256_file(path)}
+    if scheme != "moge":
+        out["spec"] = resolve_spec(path, model_spec).to_dict()
+        out["spec"].pop("source", None)
+    if scheme == "onnx":
+        from labelgen.depth.onnx_backend import _external_data_hashes
+
+        ext = _external_data_hashes(path)
+        if ext:
+            out["external_data"] = ext
+    return out
 
 
 def _load_python_model(target: str, model: str, **kwargs: Any) -> DepthModel:

@@ -1,148 +1,146 @@
-"""The build manifest ``OUT/manifest.json``, always rebuildable from the shards.
+"""The build manifest ``OUT/manifest.json``, written from the per-scene records.
 
-Public: :func:`build_manifest`, :func:`write_manifest`, :func:`load_manifest`, :func:`shard_summary`.
+Public: :func:`build_manifest`, :func:`write_manifest`, :func:`load_manifest`, ``MANIFEST_NAME``.
+
+The manifest copies what the records say (sizes, sha256 and hashes recorded by the writers when
+they wrote the files); it never re-hashes a file on disk, so a file changed after it was written
+can never become "valid" by rebuilding the manifest. ``labelgen verify`` re-hashes everything.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
-import pyarrow.parquet as pq
-
 from labelgen import __version__
+from labelgen.errors import LabelgenError
 from labelgen.manifests.schema import SCHEMA_VERSION
-from labelgen.manifests.shards import file_sha256, read_shard_info
+from labelgen.manifests.shards import atomic_write_bytes, read_shard_info
+from labelgen.manifests.store import iter_records
 
-__all__ = ["build_manifest", "write_manifest", "load_manifest", "shard_summary", "MANIFEST_NAME"]
+__all__ = ["build_manifest", "write_manifest", "load_manifest", "MANIFEST_NAME"]
 
 MANIFEST_NAME = "manifest.json"
 
 
-def shard_summary(path: Path) -> dict[str, Any]:
-    """Counts of one shard from its verdict columns (depth blobs are not read)."""
-    table = pq.read_table(path, columns=["accepted", "error", "patterns", "reasons"])
-    accepted = table.column("accepted").to_pylist()
-    errors = table.column("error").to_pylist()
-    patterns: Counter[str] = Counter()
-    rules: Counter[str] = Counter()
-    n_acc = n_rej = n_err = 0
-    for acc, err, pats, reas in zip(
-        accepted, errors, table.column("patterns").to_pylist(), table.column("reasons").to_pylist()
-    ):
-        if err is not None:
-            n_err += 1
-        elif acc:
-            n_acc += 1
-        else:
-            n_rej += 1
-            patterns.update(pats or [])
-            rules.update(reas or [])
-    return {
-        "rows": table.num_rows,
-        "accepted": n_acc,
-        "rejected": n_rej,
-        "errors": n_err,
-        "patterns": dict(patterns),
-        "rules": dict(rules),
-    }
-
-
-def build_manifest(
-    out: Path, failed_scenes: list[dict[str, str]] | None = None, extra: dict[str, Any] | None = None
-) -> dict[str, Any]:
-    """Manifest of every shard in ``OUT/shards`` (metadata from the shards themselves)."""
+def build_manifest(out: Path, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Manifest of every scene recorded in ``OUT/records`` (built and failed scenes)."""
     out = Path(out)
-    shard_files = sorted((out / "shards").glob("*.parquet"))
-    shards = []
-    totals = Counter()
+    shards: list[dict[str, Any]] = []
+    verdicts: list[dict[str, Any]] = []
+    failed: list[dict[str, Any]] = []
+    totals: Counter[str] = Counter()
     patterns: Counter[str] = Counter()
     rules: Counter[str] = Counter()
+    label_hashes: set[str] = set()
+    verdict_hashes: set[str] = set()
+    retried: list[dict[str, Any]] = []
     head: dict[str, Any] = {}
-    for path in shard_files:
-        info = read_shard_info(path)
-        summary = shard_summary(path)
+    for rec in iter_records(out):
+        if rec.get("attempts", 1) > 1:
+            retried.append({"scene": rec["scene"], "attempts": rec["attempts"]})
+        if rec.get("status") != "built":
+            failed.append({"scene": rec["scene"], "error": rec.get("error") or ""})
+            continue
+        sh, vd = rec["shard"], rec["verdicts"]
         if not head:
-            head = info.meta
+            head = rec
         shards.append(
             {
-                "path": str(path.relative_to(out)),
-                "scenes": [info.meta.get("scene")],
-                "rows": info.rows,
-                "bytes": path.stat().st_size,
-                "sha256": file_sha256(path),
-                "config_sha256": info.meta.get("config_sha256"),
+                "path": sh["path"],
+                "scenes": [rec["scene"]],
+                "rows": sh["rows"],
+                "bytes": sh["bytes"],
+                "sha256": sh["sha256"],
+                "label_sha256": rec.get("label_sha256"),
             }
         )
-        totals.update({k: summary[k] for k in ("rows", "accepted", "rejected", "errors")})
-        patterns.update(summary["patterns"])
-        rules.update(summary["rules"])
+        verdicts.append(
+            {
+                "path": vd["path"],
+                "scene": rec["scene"],
+                "rows": vd["rows"],
+                "bytes": vd["bytes"],
+                "sha256": vd["sha256"],
+                "verdict_sha256": vd.get("verdict_sha256"),
+            }
+        )
+        totals.update(rows=sh["rows"], accepted=vd["accepted"], rejected=vd["rejected"], errors=vd["errors"])
+        patterns.update(vd.get("patterns") or {})
+        rules.update(vd.get("rules") or {})
+        label_hashes.add(rec.get("label_sha256") or "")
+        verdict_hashes.add(vd.get("verdict_sha256") or "")
+    meta: dict[str, Any] = {}
+    if head:
+        try:
+            meta = read_shard_info(out / head["shard"]["path"]).meta
+        except (OSError, ValueError):
+            meta = {}
     manifest: dict[str, Any] = {
         "schema_version": SCHEMA_VERSION,
         "labelgen_version": __version__,
         "dataset": head.get("dataset"),
         "split": head.get("split"),
-        "config": head.get("config"),
-        "config_sha256": head.get("config_sha256"),
-        "model": head.get("model"),
-        "selection": head.get("selection"),
-        "thresholds": _effective_thresholds(head),
+        "label_sha256": head.get("label_sha256"),
+        "verdict_sha256": (head.get("verdicts") or {}).get("verdict_sha256"),
+        "config": meta.get("config"),
+        "model": meta.get("model"),
+        "selection": meta.get("selection"),
+        "thresholds": (head.get("verdicts") or {}).get("thresholds"),
         "totals": {
             "scenes": len(shards),
             "images": totals["rows"],
             "accepted": totals["accepted"],
             "rejected": totals["rejected"],
             "errors": totals["errors"],
-            "failed_scenes": len(failed_scenes or []),
+            "failed_scenes": len(failed),
         },
         "patterns": dict(sorted(patterns.items())),
         "rules": dict(sorted(rules.items())),
-        "failed_scenes": failed_scenes or [],
+        "failed_scenes": failed,
         "shards": shards,
+        "verdicts": verdicts,
     }
-    hashes = sorted({entry["config_sha256"] for entry in shards if entry.get("config_sha256")})
-    if len(hashes) > 1:
-        # Shards of one folder built with different configs/models (e.g. a partial --overwrite
-        # with a new config): the top-level config is the first shard's; say so loudly.
-        manifest["warnings"] = [
-            f"shards were built with {len(hashes)} different configs (config_sha256 {', '.join(h[:12] for h in hashes)}); "
-            "the top-level config is that of the first shard: rebuild with --overwrite for one consistent set"
-        ]
+    if retried:
+        manifest["retried_scenes"] = retried
+    warnings = []
+    if len(label_hashes) > 1:
+        warnings.append(
+            f"shards were built with {len(label_hashes)} different label configs (label_sha256 "
+            f"{', '.join(sorted(h[:12] for h in label_hashes))}); the top-level config is that of the first shard: "
+            "rebuild with --overwrite for one consistent set"
+        )
+    if len(verdict_hashes) > 1:
+        warnings.append(
+            f"verdicts were judged with {len(verdict_hashes)} different thresholds; re-judge with "
+            "`labelgen build --out OUT --refilter` for one consistent set"
+        )
+    if warnings:
+        manifest["warnings"] = warnings
     if extra:
         manifest.update(extra)
     return manifest
 
 
-def _effective_thresholds(meta: dict[str, Any]) -> dict[str, float] | None:
-    """The filter thresholds that produced the verdicts (of the shards' dataset), from shard metadata."""
-    filt = (meta.get("config") or {}).get("filter")
-    if filt is None:
-        return None
-    try:
-        from labelgen.filters.rules import thresholds_for
-
-        return thresholds_for(filt, meta.get("dataset"))
-    except (ImportError, ValueError):  # no filter package, or a config it cannot read: leave it out
-        return None
-
-
 def write_manifest(out: Path, manifest: dict[str, Any]) -> Path:
-    """Write ``OUT/manifest.json`` atomically."""
+    """Write ``OUT/manifest.json`` atomically (temporary, fsync, rename)."""
     path = Path(out) / MANIFEST_NAME
-    tmp = path.with_name(f".{MANIFEST_NAME}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
+    atomic_write_bytes(path, (json.dumps(manifest, indent=2, sort_keys=False) + "\n").encode())
     return path
 
 
 def load_manifest(out: Path) -> dict[str, Any]:
     path = Path(out) / MANIFEST_NAME
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except FileNotFoundError:
         raise FileNotFoundError(
             f"{path}: no manifest; is this a labelgen build folder (run `labelgen build` first)?"
         ) from None
+    except ValueError as exc:
+        raise LabelgenError(f"{path}: manifest is not valid JSON ({exc}); rebuild it with `labelgen build`") from None
+    if not isinstance(data, dict):
+        raise LabelgenError(f"{path}: manifest is not a JSON object; rebuild it with `labelgen build`")
+    return data

@@ -1,12 +1,18 @@
-"""Writing and inspecting Parquet shards (one per scene), atomically.
+"""Writing and inspecting Parquet tables atomically: label shards and verdict tables.
 
-Public: :func:`shard_path`, :func:`write_shard`, :func:`read_shard_info`, :func:`file_sha256`,
-:func:`clean_stale_temporaries`, :class:`ShardInfo`.
+Public: :func:`shard_name`, :func:`shard_path`, :func:`verdict_path`, :func:`write_shard`,
+:func:`write_verdicts`, :func:`write_parquet_atomic`, :func:`read_shard_info`, :func:`file_sha256`,
+:func:`temp_name`, :func:`clean_stale_temporaries`, :func:`atomic_write_bytes`,
+:class:`ShardInfo`, :class:`WrittenFile`, ``META_KEY``.
 
-A shard is written to a temporary name in the same folder, fsynced, and renamed: a shard that
-exists is complete. Its Parquet key-value metadata (key ``labelgen``) records the schema version,
-codec, units, labelgen version, config hash, dataset/split/scene and model identity, so the
-manifest can be rebuilt from the shards alone.
+Every file is written to a temporary name in its folder that is unique per writer (host, process,
+random id), fsynced, and renamed: a file that exists under its final name is complete. The
+sha256 of a Parquet file is computed from the bytes as they are written (not by reading the file
+back), so what a record says about a file is what the writer wrote.
+
+Parquet key-value metadata (key ``labelgen``) records the schema version, codec, units, labelgen
+version, the scene and the hash that decides resumes (label hash for shards, verdict hash for
+verdict tables), so a folder can be understood from its files alone.
 """
 
 from __future__ import annotations
@@ -15,6 +21,9 @@ import hashlib
 import json
 import os
 import re
+import secrets
+import socket
+import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,17 +34,34 @@ import pyarrow.parquet as pq
 
 from labelgen import __version__
 from labelgen.errors import BuildFolderError
-from labelgen.manifests.schema import CODEC, SCHEMA_VERSION, shard_schema
+from labelgen.manifests.records import check_row
+from labelgen.manifests.schema import (
+    CODEC,
+    LABEL_FIELDS,
+    METRICS_VERSION,
+    SCHEMA_VERSION,
+    VERDICT_COLUMNS,
+    shard_schema,
+    verdict_schema,
+)
 
 __all__ = [
     "ShardInfo",
+    "WrittenFile",
+    "shard_name",
     "shard_path",
+    "verdict_path",
     "write_shard",
+    "write_verdicts",
     "write_parquet_atomic",
+    "atomic_write_bytes",
     "read_shard_info",
     "file_sha256",
+    "temp_name",
     "clean_stale_temporaries",
     "META_KEY",
+    "PARQUET_OPTIONS",
+    "STALE_TEMP_AGE_S",
 ]
 
 META_KEY = b"labelgen"
@@ -46,11 +72,29 @@ PARQUET_OPTIONS: dict[str, Any] = {
     "write_statistics": True,
 }
 UNITS = {"depth": "m (png16: value/256)", "lidar_depth": "m (png16: value/256)", "timestamp_us": "us", "K": "px"}
+# Temporary files of other writers older than this are taken as abandoned (a killed job).
+STALE_TEMP_AGE_S = 24 * 3600.0
+_WRITER = f"{re.sub(r'[^A-Za-z0-9-]', '-', socket.gethostname())[:32]}-{os.getpid()}"
+
+
+def shard_name(scene: str) -> str:
+    """File stem of a scene: the id with characters outside ``[A-Za-z0-9._+-]`` replaced by ``_``,
+    plus ``-`` and 8 hex digits of the id's sha256 when that changed it, so two scene ids never
+    share a file (``scene:1`` and ``scene/1`` differ)."""
+    safe = _SAFE.sub("_", scene)
+    if safe != scene or not safe or safe.startswith("."):
+        safe = f"{safe.lstrip('.')}-{hashlib.sha256(scene.encode()).hexdigest()[:8]}"
+    return safe
 
 
 def shard_path(out: Path, scene: str) -> Path:
-    """``OUT/shards/<scene>.parquet`` (scene ids are made filesystem-safe)."""
-    return Path(out) / "shards" / f"{_SAFE.sub('_', scene)}.parquet"
+    """``OUT/shards/<shard_name(scene)>.parquet``."""
+    return Path(out) / "shards" / f"{shard_name(scene)}.parquet"
+
+
+def verdict_path(out: Path, scene: str) -> Path:
+    """``OUT/verdicts/<shard_name(scene)>.parquet``."""
+    return Path(out) / "verdicts" / f"{shard_name(scene)}.parquet"
 
 
 def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
@@ -61,57 +105,168 @@ def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def write_parquet_atomic(path: Path, schema: pa.Schema, tables: Iterable[pa.Table]) -> int:
-    """Write ``tables`` (one row group each) to ``path`` via a temporary name, fsync, rename.
+def temp_name(path: Path) -> Path:
+    """A temporary name beside ``path``, unique to this writer: ``.<name>.tmp-<host>-<pid>-<random>``."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.tmp-{_WRITER}-{secrets.token_hex(4)}")
 
-    Returns the row count. On any exception nothing is left behind: neither ``path`` (unless it
-    existed before, untouched) nor the temporary. The shard writer and ``--refilter`` use it.
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory handles
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+@dataclass(frozen=True)
+class WrittenFile:
+    """What a writer knows about the file it just wrote."""
+
+    path: Path
+    rows: int
+    bytes: int
+    sha256: str
+    mtime_ns: int
+
+    def record(self, out: Path) -> dict[str, Any]:
+        return {
+            "path": self.path.relative_to(out).as_posix(),
+            "rows": self.rows,
+            "bytes": self.bytes,
+            "sha256": self.sha256,
+            "mtime_ns": self.mtime_ns,
+        }
+
+
+class _HashingFile:
+    """A binary file that hashes what is written to it (Parquet writes sequentially)."""
+
+    def __init__(self, path: Path) -> None:
+        self._fh = open(path, "wb")  # noqa: SIM115 - closed by close()
+        self._h = hashlib.sha256()
+        self.size = 0
+        self.closed = False
+
+    def write(self, data: Any) -> int:
+        mv = memoryview(data)
+        self._h.update(mv)
+        self.size += mv.nbytes
+        return self._fh.write(mv)
+
+    def flush(self) -> None:
+        self._fh.flush()
+
+    def tell(self) -> int:
+        return self.size
+
+    def writable(self) -> bool:
+        return True
+
+    def readable(self) -> bool:
+        return False
+
+    def seekable(self) -> bool:
+        return False
+
+    def fsync_close(self) -> str:
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+        self.closed = True
+        return self._h.hexdigest()
+
+    def close(self) -> None:
+        if not self.closed:
+            self._fh.close()
+            self.closed = True
+
+
+def _finish(tmp: Path, path: Path) -> int:
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+    return os.stat(path).st_mtime_ns
+
+
+def write_parquet_atomic(path: Path, schema: pa.Schema, tables: Iterable[pa.Table]) -> WrittenFile:
+    """Write ``tables`` (one row group each) to ``path`` via a writer-unique temporary, fsync, rename.
+
+    Returns what was written (rows, bytes, sha256 of the bytes as written, mtime). On any exception
+    (including ``KeyboardInterrupt``) nothing is left behind: neither ``path`` (unless it existed
+    before, untouched) nor the temporary.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = temp_name(path)
     n = 0
+    sink = _HashingFile(tmp)
     try:
-        with pq.ParquetWriter(tmp, schema, **PARQUET_OPTIONS) as writer:
+        with pq.ParquetWriter(pa.PythonFile(sink, mode="w"), schema, **PARQUET_OPTIONS) as writer:
             for table in tables:
                 writer.write_table(table.replace_schema_metadata(schema.metadata))
                 n += table.num_rows
             if n == 0:
                 writer.write_table(schema.empty_table())
-        with open(tmp, "rb+") as fh:
+        digest = sink.fsync_close()
+        size = sink.size
+        mtime = _finish(tmp, path)
+    finally:
+        sink.close()
+        if tmp.exists():
+            tmp.unlink()
+    return WrittenFile(path=path, rows=n, bytes=size, sha256=digest, mtime_ns=mtime)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> WrittenFile:
+    """Write ``data`` to ``path`` atomically (writer-unique temporary, fsync, rename, dir fsync)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_name(path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        mtime = _finish(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
-    try:  # make the rename durable
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError:  # pragma: no cover - platforms without directory fsync
-        pass
-    return n
+    return WrittenFile(path=path, rows=0, bytes=len(data), sha256=hashlib.sha256(data).hexdigest(), mtime_ns=mtime)
 
 
-def write_shard(path: Path, rows: Iterable[dict[str, Any]], meta: dict[str, Any], row_group_rows: int = 24) -> int:
-    """Stream ``rows`` (dicts keyed by column) into ``path`` atomically; returns the row count.
+def _with_meta(schema: pa.Schema, meta: dict[str, Any]) -> pa.Schema:
+    return schema.with_metadata({META_KEY: json.dumps(meta, sort_keys=True).encode()})
 
+
+def write_shard(
+    path: Path, rows: Iterable[dict[str, Any]], meta: dict[str, Any], row_group_rows: int = 24
+) -> WrittenFile:
+    """Stream label rows (``ImageRecord.label_row()`` dicts) into ``path`` atomically.
+
+    Each row must have exactly the label columns of the schema (a misspelt or missing field is a
+    :class:`~labelgen.manifests.records.SchemaError`, before anything is renamed into place).
     Rows are written one row group at a time, so memory is bounded by ``row_group_rows`` rows.
     """
     full_meta = {
         "schema_version": SCHEMA_VERSION,
+        "metrics_version": METRICS_VERSION,
         "codec": CODEC,
         "units": UNITS,
         "labelgen_version": __version__,
+        "kind": "labels",
         **meta,
     }
-    schema = shard_schema().with_metadata({META_KEY: json.dumps(full_meta, sort_keys=True).encode()})
+    schema = _with_meta(shard_schema(), full_meta)
 
     def groups() -> Iterator[pa.Table]:
         group: list[dict[str, Any]] = []
         for row in rows:
+            check_row(row, LABEL_FIELDS, "label")
             group.append(row)
             if len(group) >= row_group_rows:
                 yield _table(group, schema)
@@ -122,8 +277,21 @@ def write_shard(path: Path, rows: Iterable[dict[str, Any]], meta: dict[str, Any]
     return write_parquet_atomic(path, schema, groups())
 
 
+_VERDICT_ROW_FIELDS = tuple(c.name for c in VERDICT_COLUMNS)
+
+
+def write_verdicts(path: Path, rows: Iterable[dict[str, Any]], meta: dict[str, Any]) -> WrittenFile:
+    """Write one scene's verdict table (key + accepted, reasons, patterns) atomically."""
+    rows = list(rows)
+    for row in rows:
+        check_row(row, _VERDICT_ROW_FIELDS, "verdict")
+    full_meta = {"schema_version": SCHEMA_VERSION, "labelgen_version": __version__, "kind": "verdicts", **meta}
+    schema = _with_meta(verdict_schema(), full_meta)
+    return write_parquet_atomic(path, schema, [_table(rows, schema)] if rows else [])
+
+
 def _table(rows: list[dict[str, Any]], schema: pa.Schema) -> pa.Table:
-    return pa.Table.from_pydict({name: [row.get(name) for row in rows] for name in schema.names}, schema=schema)
+    return pa.Table.from_pydict({name: [row[name] for row in rows] for name in schema.names}, schema=schema)
 
 
 @dataclass
@@ -134,19 +302,38 @@ class ShardInfo:
 
 
 def read_shard_info(path: Path) -> ShardInfo:
-    """The labelgen metadata and row count of a shard (reads only the footer)."""
-    pf = pq.ParquetFile(path)
+    """The labelgen metadata and row count of a shard or verdict table (reads only the footer)."""
+    try:
+        pf = pq.ParquetFile(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise BuildFolderError(f"{path}: not a readable Parquet file ({exc})") from None
     raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
     if raw is None:
         raise BuildFolderError(f"{path}: not a labelgen shard (no 'labelgen' key in the Parquet metadata)")
     return ShardInfo(path=Path(path), meta=json.loads(raw), rows=pf.metadata.num_rows)
 
 
-def clean_stale_temporaries(shards_dir: Path) -> int:
-    """Remove temporaries left by a killed build; returns how many were removed."""
+def _writer_of(tmp: Path) -> str | None:
+    m = re.search(r"\.tmp-(.+)-[0-9a-f]{8}$", tmp.name)
+    return m.group(1) if m else None
+
+
+def clean_stale_temporaries(folder: Path, max_age_s: float = STALE_TEMP_AGE_S, all_writers: bool = False) -> int:
+    """Remove temporaries of this writer (host and process), and of other writers only when older
+    than ``max_age_s`` (or all of them with ``all_writers``, as ``labelgen clean`` does); returns
+    how many were removed. Never a liveness test of another process (it may run on another host)."""
     n = 0
-    if Path(shards_dir).is_dir():
-        for tmp in Path(shards_dir).glob(".*.parquet.tmp-*"):
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    now = time.time()
+    for tmp in folder.glob(".*.tmp-*"):
+        mine = _writer_of(tmp) == _WRITER
+        try:
+            old = now - tmp.stat().st_mtime > max_age_s
+        except FileNotFoundError:
+            continue
+        if mine or old or all_writers:
             tmp.unlink(missing_ok=True)
             n += 1
     return n

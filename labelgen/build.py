@@ -1,0 +1,255 @@
+"""The build driver: plan every scene (keep, re-judge or label), run the labelling on an executor,
+write the manifest.
+
+Public: :func:`run_build`, :class:`BuildSummary`, :func:`plan_build`, :class:`BuildPlan`,
+:func:`selection`, and re-exports :class:`BuildRequest`, :class:`SceneResult`.
+
+Per scene, from its record (``OUT/records/<scene>.json``) and the two hashes:
+
+* label hash differs, no record, a failed record, or the shard's size/mtime differ from the
+  record and its bytes differ too -> **label** it (the model runs);
+* label hash matches, verdict hash differs (thresholds or rules changed) -> **re-judge** it from
+  the stored metrics (the model is not loaded when no scene needs labelling);
+* both match -> **keep** it (resumed).
+
+The model is identified from its files (:func:`labelgen.depth.model_fingerprint`), so deciding
+what to redo never constructs the model runtime.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from labelgen import __version__
+from labelgen.config import dump_toml, label_config, label_hash, verdict_hash
+from labelgen.errors import LabelgenError
+from labelgen.filters.rules import thresholds_for
+from labelgen.manifests.manifest import build_manifest, write_manifest
+from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporaries, file_sha256
+from labelgen.manifests.store import file_matches, read_record, write_record
+from labelgen.rejudge import rejudge_scene, rules_identity
+from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, open_adapter, open_model, verdict_meta
+from labelgen.types import Scene
+
+__all__ = ["run_build", "BuildSummary", "BuildPlan", "plan_build", "selection", "BuildRequest", "SceneResult"]
+
+
+@dataclass
+class BuildSummary:
+    out: Path
+    manifest: dict[str, Any]
+    results: list[SceneResult]
+    label_sha256: str
+    verdict_sha256: str
+    elapsed_s: float
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def failed_scenes(self) -> list[SceneResult]:
+        return [r for r in self.results if r.status == "failed"]
+
+    @property
+    def ok(self) -> bool:
+        t = self.manifest["totals"]
+        return t["errors"] == 0 and not self.failed_scenes
+
+    def line(self) -> str:
+        t = self.manifest["totals"]
+        built = sum(r.status == "built" for r in self.results)
+        skipped = sum(r.status == "skipped" for r in self.results)
+        rejudged = sum(r.status == "rejudged" for r in self.results)
+        retried = sum(r.attempts > 1 for r in self.results)
+        parts = [
+            f"{t['scenes']} scenes, {t['images']} images: {t['accepted']} accepted, {t['rejected']} rejected, "
+            f"{t['errors']} errors",
+            f"{built} built, {skipped} resumed" + (f", {rejudged} re-judged" if rejudged else ""),
+        ]
+        if retried:
+            parts.append(f"{retried} retried")
+        if self.failed_scenes:
+            parts.append(f"{len(self.failed_scenes)} scenes FAILED")
+        return "; ".join(parts) + f" ({self.elapsed_s:.1f} s)"
+
+
+def selection(req: BuildRequest, adapter: Any) -> dict[str, Any]:
+    """The dataset part of the label hash: dataset, version, split, the adapter's effective options
+    (defaults included) and an identity of its input files (survives moving the root)."""
+    eff = getattr(adapter, "effective_options", None)
+    ident = getattr(adapter, "data_identity", None)
+    return {
+        "dataset": req.dataset,
+        "version": req.version,
+        "split": req.split,
+        "options": eff() if callable(eff) else dict(req.options()),
+        "data": ident() if callable(ident) else None,
+    }
+
+
+def select_scenes(adapter: Any, names: list[str] | None, limit: int | None) -> list[Scene]:
+    from labelgen.adapters import DatasetError
+
+    scenes = adapter.scenes()
+    if names:
+        names = list(dict.fromkeys(names))  # a scene named twice is built once
+        by_id = {s.id: s for s in scenes}
+        unknown = [n for n in names if n not in by_id]
+        if unknown:
+            raise DatasetError(
+                f"unknown scene(s) {', '.join(unknown)}; the dataset has {len(scenes)} scenes, e.g. "
+                + ", ".join(s.id for s in scenes[:5])
+            )
+        scenes = [by_id[n] for n in names]
+    if limit is not None:
+        scenes = scenes[: max(0, limit)]
+    return scenes
+
+
+@dataclass
+class BuildPlan:
+    label_sha256: str
+    label_meta: dict[str, Any]
+    keep: list[tuple[Scene, dict[str, Any]]] = field(default_factory=list)
+    rejudge: list[tuple[Scene, dict[str, Any]]] = field(default_factory=list)
+    label: list[Scene] = field(default_factory=list)
+    tampered: list[str] = field(default_factory=list)
+
+
+def _shard_intact(out: Path, rec: dict[str, Any]) -> tuple[bool, bool]:
+    """(intact, tampered): the shard matches its record by size+mtime, or else by its bytes."""
+    entry = rec.get("shard") or {}
+    if file_matches(out, entry):
+        return True, False
+    path = out / entry.get("path", "")
+    if not path.is_file() or path.stat().st_size != entry.get("bytes"):
+        return False, path.exists()
+    if file_sha256(path) == entry.get("sha256"):
+        # Same bytes (e.g. copied with a new mtime): keep, and record the new mtime.
+        rec["shard"] = {**entry, "mtime_ns": path.stat().st_mtime_ns}
+        write_record(out, rec)
+        return True, False
+    return False, True
+
+
+def plan_build(req: BuildRequest, scenes: list[Scene], label_sha: str, label_meta: dict[str, Any]) -> BuildPlan:
+    out = Path(req.out)
+    plan = BuildPlan(label_sha256=label_sha, label_meta=label_meta)
+    for scene in scenes:
+        rec = None if req.overwrite else read_record(out, scene.id)
+        if rec is None or rec.get("status") != "built" or rec.get("label_sha256") != label_sha:
+            plan.label.append(scene)
+            continue
+        intact, tampered = _shard_intact(out, rec)
+        if not intact:
+            if tampered:
+                plan.tampered.append(scene.id)
+            plan.label.append(scene)
+            continue
+        thresholds = thresholds_for(req.config.filter, scene.dataset)
+        vh = verdict_hash(thresholds, rules_identity())
+        entry = rec.get("verdicts") or {}
+        if entry.get("verdict_sha256") == vh and file_matches(out, entry):
+            plan.keep.append((scene, rec))
+        else:
+            plan.rejudge.append((scene, rec))
+    return plan
+
+
+def run_build(
+    req: BuildRequest,
+    executor: str = "local",
+    show_progress: bool = True,
+    executor_options: dict[str, Any] | None = None,
+) -> BuildSummary:
+    """Build (or resume, or re-judge) the labels of ``req`` into ``req.out``; returns the summary."""
+    from tqdm import tqdm
+
+    from labelgen.depth import model_fingerprint
+
+    t0 = time.perf_counter()
+    out = Path(req.out)
+    adapter = open_adapter(req)
+    scenes = select_scenes(adapter, req.scenes, req.limit)
+    fingerprint = model_fingerprint(
+        req.model, dataset_root=req.root, model_spec=req.model_spec, load=lambda: open_model(req)
+    )
+    sel = selection(req, adapter)
+    label_sha = label_hash(req.config, fingerprint, sel)
+    label_meta = {
+        "label_sha256": label_sha,
+        "config": {k: v for k, v in req.config.to_dict().items() if k != "filter"},
+        "label_config": label_config(req.config),
+        "model_fingerprint": fingerprint,
+        "selection": sel,
+        "root": str(req.root),
+    }
+    for sub in ("shards", "verdicts", "records"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+        clean_stale_temporaries(out / sub)
+    atomic_write_bytes(out / "config.toml", dump_toml(req.config.to_dict()).encode())
+
+    plan = plan_build(req, scenes, label_sha, label_meta)
+    results: list[SceneResult] = [SceneResult(s.id, "skipped", rows=r["shard"]["rows"]) for s, r in plan.keep]
+    notes: list[str] = []
+    if plan.tampered:
+        notes.append(
+            f"{len(plan.tampered)} shard(s) changed on disk since they were written and are rebuilt: "
+            + ", ".join(plan.tampered[:10])
+        )
+    for scene, rec in plan.rejudge:
+        thresholds = thresholds_for(req.config.filter, scene.dataset)
+        rejudge_scene(out, rec, thresholds, verdict_hash(thresholds, rules_identity()))
+        results.append(SceneResult(scene.id, "rejudged", rows=rec["shard"]["rows"]))
+    if plan.rejudge:
+        how = "model not run" if not plan.label else "model run only for the scenes to label"
+        notes.append(f"thresholds changed: re-judged {len(plan.rejudge)} scenes from stored metrics, {how}")
+
+    jobs = [_job(req, s, label_meta) for s in plan.label]
+    total = sum((s.num_images or 0) for s in plan.label) or None
+    bar = tqdm(total=total, unit="img", desc="labelling", disable=not show_progress or not jobs, dynamic_ncols=True)
+    try:
+        if not jobs:
+            pass
+        elif executor == "ray":
+            from labelgen.ray_executor import run_scenes_ray
+
+            results.extend(run_scenes_ray(req, jobs, bar, **(executor_options or {})))
+        else:
+            from labelgen.executors import run_scenes_local
+
+            results.extend(run_scenes_local(req, jobs, bar))
+    finally:
+        bar.close()
+
+    manifest = build_manifest(out)
+    manifest["labelgen_version"] = __version__
+    write_manifest(out, manifest)
+    order = {s.id: i for i, s in enumerate(scenes)}
+    results.sort(key=lambda r: order.get(r.scene, len(order)))
+    return BuildSummary(
+        out=out,
+        manifest=manifest,
+        results=results,
+        label_sha256=label_sha,
+        verdict_sha256=manifest.get("verdict_sha256") or "",
+        elapsed_s=time.perf_counter() - t0,
+        notes=notes,
+    )
+
+
+def _job(req: BuildRequest, scene: Scene, label_meta: dict[str, Any]) -> SceneJob:
+    thresholds = thresholds_for(req.config.filter, scene.dataset)
+    vh = verdict_hash(thresholds, rules_identity())
+    return SceneJob(
+        scene=scene,
+        label_meta=label_meta,
+        verdict_meta=verdict_meta(thresholds, vh, label_meta["label_sha256"]),
+        thresholds=thresholds,
+    )
+
+
+def require_build_folder(out: Path) -> None:
+    if not (Path(out) / "records").is_dir():
+        raise LabelgenError(f"{out}: not a labelgen build folder (no records/); run `labelgen build` first")
