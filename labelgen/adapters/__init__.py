@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
+from labelgen.errors import LabelgenError
 from labelgen.types import Frame, Scene
 
 __all__ = [
@@ -61,15 +62,11 @@ __all__ = [
     "parse_stride",
 ]
 
-try:  # the project-wide error base, where it exists
-    from labelgen.errors import LabelgenError as _ErrorBase
-except ImportError:  # pragma: no cover - depends on the rest of the package
-    _ErrorBase = RuntimeError  # type: ignore[misc,assignment]
 
-
-class DatasetError(_ErrorBase):  # type: ignore[valid-type,misc]
+class DatasetError(LabelgenError, RuntimeError):
     """A dataset file is missing or malformed, or an adapter option is wrong; the message names the
-    file (or option) and the fix."""
+    file (or option) and the fix. A :class:`~labelgen.errors.LabelgenError` (one line for the
+    command line), still a ``RuntimeError`` for callers that catch that."""
 
 
 # ------------------------------------------------------------------------------------------------
