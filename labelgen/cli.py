@@ -1,7 +1,11 @@
 """The ``labelgen`` command line.
 
-Commands: ``build``, ``demo``, ``datasets`` (and the audit/verify/inspect/calibrate commands
-registered from their packages).
+Commands: ``build``, ``demo``, ``datasets``, ``calibrate`` (and ``audit``, ``verify``, ``inspect``
+from :mod:`labelgen.audit.cli`).
+
+Errors: a :class:`labelgen.errors.LabelgenError` or an ``OSError`` raised by any command is printed
+as ``labelgen: error: <message>`` with exit status 2 (:mod:`labelgen.cli_errors`); anything else is
+a bug and stays a traceback. So commands do not catch errors themselves.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from pathlib import Path
 import click
 
 from labelgen import __version__
+from labelgen.cli_errors import LabelgenGroup
 
 EPILOG_BUILD = """\b
 Examples:
@@ -22,13 +27,7 @@ Examples:
 """
 
 
-class LabelgenError(click.ClickException):
-    """A user-facing error: printed as one line, exit status 2."""
-
-    exit_code = 2
-
-
-@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.group(cls=LabelgenGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="labelgen")
 def cli() -> None:
     """Dense, metric depth labels for driving datasets.
@@ -45,7 +44,7 @@ def _parse_options(pairs: tuple[str, ...]) -> dict:
     opts = {}
     for pair in pairs:
         if "=" not in pair:
-            raise LabelgenError(f"--option {pair!r}: expected KEY=VALUE")
+            raise click.BadParameter(f"{pair!r}: expected KEY=VALUE (e.g. stride=5)", param_hint="--option")
         key, value = pair.split("=", 1)
         try:
             opts[key] = json.loads(value)
@@ -111,22 +110,15 @@ def build(
     quiet,
 ) -> None:
     """Build depth labels for a dataset into OUT (resumable)."""
-    from labelgen.config import ConfigError, load_config
+    from labelgen.config import load_config
 
-    try:
-        cfg = load_config(config_path)
-    except ConfigError as exc:
-        raise LabelgenError(str(exc)) from None
+    cfg = load_config(config_path)
     if embed_images:
         cfg.output.embed_images = True
     if refilter:
         from labelgen.filters.refilter import refilter_build
 
-        try:
-            summary = refilter_build(Path(out), cfg, dataset=dataset)
-        except (FileNotFoundError, ValueError) as exc:
-            raise LabelgenError(str(exc)) from None
-        click.echo(summary)
+        click.echo(refilter_build(Path(out), cfg, dataset=dataset))
         return
     missing = [name for name, value in (("--root", root), ("--model", model)) if not value]
     if missing:
@@ -154,21 +146,16 @@ def build(
 
 
 def _run(req, executor: str, address: str | None, quiet: bool):
-    from labelgen.adapters import DatasetError
-    from labelgen.depth.base import DepthModelError
-    from labelgen.depth.spec import ModelLoadError
     from labelgen.executors import run_build
 
-    try:
-        return run_build(
-            req,
-            executor=executor,
-            show_progress=not quiet,
-            executor_options={"address": address} if executor == "ray" else None,
-        )
-    except (DatasetError, ModelLoadError, DepthModelError, FileNotFoundError, ValueError, ImportError) as exc:
-        # Problems that stop the whole build before any scene (bad root, model, config): one line.
-        raise LabelgenError(str(exc)) from None
+    # Problems that stop the whole build before any scene (bad root, model, config) are
+    # LabelgenErrors, printed as one line by the group; a failing scene is reported in the summary.
+    return run_build(
+        req,
+        executor=executor,
+        show_progress=not quiet,
+        executor_options={"address": address} if executor == "ray" else None,
+    )
 
 
 def _report(summary) -> None:
@@ -189,8 +176,10 @@ def _report(summary) -> None:
 
 @cli.command()
 @click.option("--out", default="labelgen-demo", show_default=True, type=click.Path(file_okay=False))
-@click.option("--scenes", "n_scenes", type=int, default=2, show_default=True, help="Synthetic scenes.")
-@click.option("--samples", type=int, default=4, show_default=True, help="2 Hz samples per scene.")
+@click.option(
+    "--scenes", "n_scenes", type=click.IntRange(min=1), default=2, show_default=True, help="Synthetic scenes."
+)
+@click.option("--samples", type=click.IntRange(min=1), default=4, show_default=True, help="2 Hz samples per scene.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workers", type=int, default=1, show_default=True)
 @click.option("--no-inject", is_flag=True, help="No injected failure patterns.")
@@ -269,13 +258,9 @@ def calibrate(out, drops, write) -> None:
     Example: labelgen calibrate /labels/nuscenes --drop abs_rel=5% --drop scale=2%
              labelgen build ... --out /labels/nuscenes --config /labels/nuscenes/calibrated.toml --refilter
     """
-    from labelgen.config import ConfigError
     from labelgen.filters.calibrate import calibrate_build, parse_drop
 
-    try:
-        table, path, _ = calibrate_build(Path(out), parse_drop(drops), Path(write) if write else None)
-    except (FileNotFoundError, ValueError, ConfigError) as exc:
-        raise LabelgenError(str(exc)) from None
+    table, path, _ = calibrate_build(Path(out), parse_drop(drops), Path(write) if write else None)
     click.echo(table)
     click.echo(f"wrote {path}; apply with: labelgen build ... --out {out} --config {path} --refilter")
 

@@ -10,19 +10,18 @@ from pathlib import Path
 
 import click
 
+from labelgen.cli_errors import LabelgenCommand
+
 __all__ = ["audit", "verify", "inspect_cmd"]
 
 
-class _UserError(click.ClickException):
-    exit_code = 2
-
-
 @click.command(
+    cls=LabelgenCommand,
     epilog="""\b
 Examples:
   labelgen audit /labels/nuscenes-mini
   labelgen audit /labels/nuscenes-mini --examples 6 --by scene
-"""
+""",
 )
 @click.argument("out", type=click.Path(file_okay=False, exists=True))
 @click.option(
@@ -40,18 +39,16 @@ def audit(out: str, examples: int, by: str, quiet: bool) -> None:
     """Write a failure-pattern report to OUT/audit/index.html and print a summary."""
     from labelgen.audit.report import run_audit
 
-    try:
-        result = run_audit(Path(out), examples=examples, by=by, progress=not quiet)
-    except (FileNotFoundError, ValueError) as exc:
-        raise _UserError(str(exc)) from None
+    result = run_audit(Path(out), examples=examples, by=by, progress=not quiet)
     click.echo(result.summary)
 
 
 @click.command(
+    cls=LabelgenCommand,
     epilog="""\b
 Example:
   labelgen verify /labels/nuscenes-mini && echo intact
-"""
+""",
 )
 @click.argument("out", type=click.Path(file_okay=False, exists=True))
 @click.option("--quiet", is_flag=True, help="No progress bar.")
@@ -71,6 +68,7 @@ def verify(out: str, quiet: bool) -> None:
 
 @click.command(
     "inspect",
+    cls=LabelgenCommand,
     epilog="""\b
 Examples:
   labelgen inspect /labels/mini --scene scene-0061 --frame 3 --camera CAM_FRONT --save /tmp/look
@@ -102,35 +100,32 @@ def inspect_cmd(
     from labelgen.audit import inspect as ins
     from labelgen.manifests.shards import read_shard_info
 
-    try:
-        path = ins.find_shard(out, scene)
-        root = read_shard_info(path).meta.get("root")
-        if frame is None:
-            frame = ins._first_frame(path)
-        rows = ins.read_rows(path, frame=frame, camera=camera)
-        if not rows:
-            what = f"frame {frame}" + (f" camera {camera!r}" if camera else "")
-            cams = sorted({r["camera"] for r in ins.read_rows(path, frame=frame, columns=["camera"])})
-            raise ins.InspectError(
-                f"{path}: scene {scene!r} has no {what}; frames: {ins._frames(path)}"
-                + (f"; cameras of frame {frame}: {', '.join(cams)}" if cams else "")
-            )
-        for row in rows:
-            click.echo(ins.describe_row(row))
-            if save:
-                image, why = ins.row_image(row, root)
-                if why:
-                    click.echo(f"  note: {why}", err=True)
-                overlays, _ = ins.render_overlays(row, image)
-                stem = f"{scene}_{frame:04d}_{row['camera']}".replace("/", "_")
-                paths = ins.save_overlays(overlays, save, stem)
-                click.echo("  overlays: " + ", ".join(str(p) for p in paths.values()))
-        if ply or view:
-            pts = ins.frame_points(out, scene, frame, root)
-            if ply:
-                backend = ins.write_ply(ply, pts.xyz, pts.rgb)
-                click.echo(f"ply: {ply} ({pts.xyz.shape[0]} points from {len(pts.cameras)} cameras, {backend})")
-            if view:
-                ins.view_points(pts.xyz, pts.rgb, title=f"{scene} frame {frame}")
-    except (ins.InspectError, FileNotFoundError, ValueError) as exc:
-        raise _UserError(str(exc)) from None
+    path = ins.find_shard(out, scene)
+    root = read_shard_info(path).meta.get("root")
+    if frame is None:
+        frame = ins._first_frame(path)
+    rows = ins.read_rows(path, frame=frame, camera=camera)
+    if not rows:
+        what = f"frame {frame}" + (f" camera {camera!r}" if camera else "")
+        cams = sorted({r["camera"] for r in ins.read_rows(path, frame=frame, columns=["camera"])})
+        raise ins.InspectError(
+            f"{path}: scene {scene!r} has no {what}; frames: {ins._frames(path)}"
+            + (f"; cameras of frame {frame}: {', '.join(cams)}" if cams else "")
+        )
+    for row in rows:
+        click.echo(ins.describe_row(row))
+        if save:
+            image, why = ins.row_image(row, root)
+            if why:
+                click.echo(f"  note: {why}", err=True)
+            overlays, _ = ins.render_overlays(row, image)
+            stem = f"{scene}_{frame:04d}_{row['camera']}".replace("/", "_")
+            paths = ins.save_overlays(overlays, save, stem)
+            click.echo("  overlays: " + ", ".join(str(p) for p in paths.values()))
+    if ply or view:
+        pts = ins.frame_points(out, scene, frame, root)
+        if ply:
+            backend = ins.write_ply(ply, pts.xyz, pts.rgb)
+            click.echo(f"ply: {ply} ({pts.xyz.shape[0]} points from {len(pts.cameras)} cameras, {backend})")
+        if view:
+            ins.view_points(pts.xyz, pts.rgb, title=f"{scene} frame {frame}")
