@@ -31,7 +31,8 @@ from labelgen.manifests.manifest import build_manifest, write_manifest
 from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporaries, file_sha256
 from labelgen.manifests.store import file_matches, read_record, write_record
 from labelgen.rejudge import rejudge_scene, rules_identity
-from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, open_adapter, open_model, verdict_meta
+from labelgen import scene_task
+from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, verdict_meta
 from labelgen.types import Scene
 
 __all__ = ["run_build", "BuildSummary", "BuildPlan", "plan_build", "selection", "BuildRequest", "SceneResult"]
@@ -170,10 +171,10 @@ def run_build(
 
     t0 = time.perf_counter()
     out = Path(req.out)
-    adapter = open_adapter(req)
+    adapter = scene_task.open_adapter(req)
     scenes = select_scenes(adapter, req.scenes, req.limit)
     fingerprint = model_fingerprint(
-        req.model, dataset_root=req.root, model_spec=req.model_spec, load=lambda: open_model(req)
+        req.model, dataset_root=req.root, model_spec=req.model_spec, load=lambda: scene_task.open_model(req)
     )
     sel = selection(req, adapter)
     label_sha = label_hash(req.config, fingerprint, sel)
@@ -206,6 +207,10 @@ def run_build(
         how = "model not run" if not plan.label else "model run only for the scenes to label"
         notes.append(f"thresholds changed: re-judged {len(plan.rejudge)} scenes from stored metrics, {how}")
 
+    if plan.label:
+        # Load the model here once, so a model that cannot load is one clear error before any
+        # scene runs (in-process builds reuse this instance; worker processes load their own).
+        scene_task.open_model(req)
     jobs = [_job(req, s, label_meta) for s in plan.label]
     total = sum((s.num_images or 0) for s in plan.label) or None
     bar = tqdm(total=total, unit="img", desc="labelling", disable=not show_progress or not jobs, dynamic_ncols=True)

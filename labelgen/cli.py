@@ -54,7 +54,7 @@ def _parse_options(pairs: tuple[str, ...]) -> dict:
 
 
 @cli.command(epilog=EPILOG_BUILD)
-@click.option("--dataset", required=True, help="Dataset adapter (see `labelgen datasets`).")
+@click.option("--dataset", default=None, help="Dataset adapter (see `labelgen datasets`; not needed with --refilter).")
 @click.option("--root", type=click.Path(file_okay=False), help="Dataset root folder (not needed with --refilter).")
 @click.option(
     "--version", "version", default=None, help="Dataset version/table folder (nuScenes: v1.0-mini, v1.0-trainval)."
@@ -116,14 +116,14 @@ def build(
     if embed_images:
         cfg.output.embed_images = True
     if refilter:
-        from labelgen.filters.refilter import refilter_build
+        from labelgen.rejudge import refilter_build
 
-        click.echo(refilter_build(Path(out), cfg, dataset=dataset))
+        click.echo(refilter_build(Path(out), cfg, show_progress=not quiet))
         return
-    missing = [name for name, value in (("--root", root), ("--model", model)) if not value]
+    missing = [name for name, value in (("--dataset", dataset), ("--root", root), ("--model", model)) if not value]
     if missing:
         raise click.UsageError(f"missing option(s) {', '.join(missing)} (needed unless --refilter)")
-    from labelgen.executors import BuildRequest
+    from labelgen.build import BuildRequest
 
     req = BuildRequest(
         dataset=dataset,
@@ -146,7 +146,7 @@ def build(
 
 
 def _run(req, executor: str, address: str | None, quiet: bool):
-    from labelgen.executors import run_build
+    from labelgen.build import run_build
 
     # Problems that stop the whole build before any scene (bad root, model, config) are
     # LabelgenErrors, printed as one line by the group; a failing scene is reported in the summary.
@@ -163,6 +163,8 @@ def _report(summary) -> None:
         click.echo(f"scene {r.scene} failed: {r.message}", err=True)
     for warning in summary.manifest.get("warnings", []):
         click.echo(f"warning: {warning}", err=True)
+    for note in getattr(summary, "notes", []):
+        click.echo(f"labelgen: {note}")
     click.echo(f"labelgen: {summary.line()}")
     click.echo(f"manifest: {Path(summary.out) / 'manifest.json'}")
     if not summary.ok:
@@ -172,6 +174,19 @@ def _report(summary) -> None:
             err=True,
         )
         sys.exit(1)
+
+
+@cli.command()
+@click.argument("out", type=click.Path(file_okay=False, exists=True))
+def upgrade(out) -> None:
+    """Convert a build folder written by an older labelgen to the current schema (no model run).
+
+    \b
+    Example: labelgen upgrade /labels/nuscenes-mini
+    """
+    from labelgen.upgrade import upgrade_build
+
+    click.echo(upgrade_build(Path(out)))
 
 
 @cli.command()
@@ -193,8 +208,8 @@ def demo(out, n_scenes, samples, seed, workers, no_inject, quiet) -> None:
     """
     import time
 
+    from labelgen.build import BuildRequest
     from labelgen.config import load_config
-    from labelgen.executors import BuildRequest
     from labelgen.synthetic import generate_world
 
     t0 = time.perf_counter()
@@ -220,9 +235,11 @@ def demo(out, n_scenes, samples, seed, workers, no_inject, quiet) -> None:
 @cli.command()
 def datasets() -> None:
     """List the dataset adapters and what each needs."""
-    from labelgen.adapters import _MODULES, get_adapter
+    import json
 
-    for name in _MODULES:
+    from labelgen.adapters import dataset_names, describe_options, get_adapter
+
+    for name in dataset_names():
         try:
             cls = get_adapter(name)
         except ImportError as exc:
@@ -231,45 +248,18 @@ def datasets() -> None:
         click.echo(f"{name:10s} {cls.description}")
         if cls.needs:
             click.echo(f"{'':10s} needs: {cls.needs}")
+        for opt, type_str, default, help_text in describe_options(cls):
+            click.echo(f"{'':10s} --option {opt}=...  [{type_str}; default {json.dumps(default)}] {help_text}")
 
-
-@cli.command()
-@click.argument("out", type=click.Path(file_okay=False, exists=True))
-@click.option(
-    "--drop",
-    "drops",
-    multiple=True,
-    help="METRIC=P%: reject the worst P percent on METRIC (abs_rel, delta1, overlap, lidar_points, uv_spread, "
-    "scale, shift; two-sided metrics split P over both tails); METRIC=keep keeps the current threshold.",
-)
-@click.option(
-    "--write",
-    "write",
-    default=None,
-    type=click.Path(dir_okay=False),
-    help="Config file to write (default: OUT/calibrated.toml).",
-)
-def calibrate(out, drops, write) -> None:
-    """Propose filter thresholds from a build's own metric distribution (by percentile).
-
-    \b
-    Prints each rule's current and proposed threshold and how many images each would reject, and
-    writes a config that `labelgen build --config` accepts.
-    Example: labelgen calibrate /labels/nuscenes --drop abs_rel=5% --drop scale=2%
-             labelgen build ... --out /labels/nuscenes --config /labels/nuscenes/calibrated.toml --refilter
-    """
-    from labelgen.filters.calibrate import calibrate_build, parse_drop
-
-    table, path, _ = calibrate_build(Path(out), parse_drop(drops), Path(write) if write else None)
-    click.echo(table)
-    click.echo(f"wrote {path}; apply with: labelgen build ... --out {out} --config {path} --refilter")
 
 
 from labelgen.audit.cli import audit, inspect_cmd, verify  # noqa: E402 - commands of labelgen.audit
+from labelgen.filters.cli import calibrate  # noqa: E402 - command of labelgen.filters
 
 cli.add_command(audit)
 cli.add_command(verify)
 cli.add_command(inspect_cmd)
+cli.add_command(calibrate)
 
 
 def main() -> None:  # pragma: no cover

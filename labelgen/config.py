@@ -1,12 +1,14 @@
 """Build configuration: TOML file + dataclass defaults, validated, hashed.
 
-Public: :class:`Config`, :class:`ConfigError`, :func:`load_config`, :func:`config_hash`,
-:func:`dump_toml`.
+Public: :class:`Config`, :class:`ConfigError`, :func:`load_config`, :func:`label_hash`,
+:func:`verdict_hash`, :func:`label_config`, :func:`dump_toml`.
 
 Configuration is data. Every key has a default here; a user TOML file overrides any subset.
-Unknown keys, wrong types and inconsistent values are errors naming the key. The effective
-config (plus the model identity and dataset selection) is hashed; a shard built with another
-hash is rebuilt on resume.
+Unknown keys, wrong types and inconsistent values are errors naming the key. Two hashes decide
+what a resumed build redoes: the *label hash* (projection, LiDAR, alignment, embedded images,
+model fingerprint, dataset selection and input data) -- a shard built with another one is
+rebuilt -- and the *verdict hash* (filter thresholds and rules) -- a scene with another one is
+re-judged from its stored metrics without running the model.
 """
 
 from __future__ import annotations
@@ -25,14 +27,21 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from labelgen.errors import LabelgenError
+from labelgen.adapters import dataset_names
+from labelgen.errors import ConfigError
 from labelgen.geometry import ProjectionParams
+from labelgen.thresholds import normalise_filter_config
 
-__all__ = ["Config", "ConfigError", "load_config", "config_hash", "dump_toml"]
-
-
-class ConfigError(LabelgenError, ValueError):
-    """A configuration value is unknown, of the wrong type or inconsistent; names the key."""
+__all__ = [
+    "Config",
+    "ConfigError",
+    "load_config",
+    "label_config",
+    "label_hash",
+    "verdict_hash",
+    "sha256_json",
+    "dump_toml",
+]
 
 
 @dataclass
@@ -76,7 +85,7 @@ class Config:
     align: AlignConfig = field(default_factory=AlignConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
-    # Per-dataset filter thresholds; filled and validated by labelgen.filters (see there).
+    # Per-dataset filter thresholds; merged and validated by labelgen.thresholds (see there).
     filter: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -144,11 +153,9 @@ def config_from_dict(data: dict[str, Any]) -> Config:
 
 
 def _validate_filter(cfg: Config) -> None:
-    try:
-        from labelgen.filters.rules import normalise_filter_config
-    except ImportError:
-        return
-    cfg.filter = normalise_filter_config(cfg.filter)
+    """Merge and validate ``cfg.filter`` (:mod:`labelgen.thresholds`); a ``[filter.<dataset>]`` table
+    may name any registered adapter besides the datasets of the packaged defaults."""
+    cfg.filter = normalise_filter_config(cfg.filter, datasets=dataset_names())
 
 
 def load_config(path: str | Path | None = None) -> Config:
@@ -172,10 +179,37 @@ def canonical_json(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
-def config_hash(cfg: Config, model_identity: dict, selection: dict) -> str:
-    """sha256 over everything that changes shard contents: config, model identity, dataset selection."""
-    payload = {"config": cfg.to_dict(), "model": model_identity, "selection": selection}
-    return hashlib.sha256(canonical_json(payload).encode()).hexdigest()
+# Config sections that determine the label blobs (with the model, the dataset selection and the
+# input data). [filter] only decides verdicts; [model] batch_size and output.row_group_rows change
+# how the work is done or laid out, not what is stored.
+LABEL_SECTIONS = ("projection", "lidar", "align")
+LABEL_OUTPUT_KEYS = ("embed_images",)
+
+
+def label_config(cfg: Config) -> dict[str, Any]:
+    """The part of ``cfg`` that determines the stored labels (hashed into the label hash)."""
+    d = cfg.to_dict()
+    out = {k: d[k] for k in LABEL_SECTIONS}
+    out["output"] = {k: d["output"][k] for k in LABEL_OUTPUT_KEYS}
+    return out
+
+
+def sha256_json(obj: Any) -> str:
+    """sha256 of the canonical JSON of ``obj``."""
+    return hashlib.sha256(canonical_json(obj).encode()).hexdigest()
+
+
+def label_hash(cfg: Config, model_fingerprint: dict, selection: dict) -> str:
+    """sha256 over everything that determines the label blobs: the label part of the config, the
+    model's fingerprint (weights and spec files) and the dataset selection (dataset, version,
+    split, effective adapter options, identity of the input data)."""
+    return sha256_json({"config": label_config(cfg), "model": model_fingerprint, "selection": selection})
+
+
+def verdict_hash(thresholds: dict[str, float], rules: Any) -> str:
+    """sha256 over what decides verdicts from stored metrics: the effective thresholds of the
+    dataset and the rule set (ids and version)."""
+    return sha256_json({"thresholds": {k: float(v) for k, v in sorted(thresholds.items())}, "rules": rules})
 
 
 def _toml_value(value: Any) -> str:

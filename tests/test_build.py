@@ -48,10 +48,10 @@ def build_args(root: Path, out: Path, *extra: str) -> list[str]:
 
 
 def read_rows(out: Path) -> dict[str, list[dict]]:
-    tables = {}
-    for path in sorted((out / "shards").glob("*.parquet")):
-        tables[path.name] = pq.read_table(path).to_pylist()
-    return tables
+    """Rows per shard file: label columns joined with the current verdicts."""
+    from labelgen.manifests.store import read_scene
+
+    return {path.name: read_scene(out, path).to_pylist() for path in sorted((out / "shards").glob("*.parquet"))}
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_build_writes_one_shard_per_scene_and_a_manifest(reference_build):
     assert manifest["totals"]["images"] == 3 * 2 * 6
     assert manifest["totals"]["errors"] == 0
     assert manifest["model"]["backend"] == "sim"
-    assert len(manifest["config_sha256"]) == 64
+    assert len(manifest["label_sha256"]) == 64 and len(manifest["verdict_sha256"]) == 64
     for entry in manifest["shards"]:
         path = reference_build / entry["path"]
         assert path.stat().st_size == entry["bytes"]
@@ -105,20 +105,20 @@ def test_build_killed_with_sigkill_resumes_to_identical_shards(world, reference_
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
-        if list((out / "shards").glob("*.parquet")):
+        if list((out / "records").glob("*.json")):
             break
         time.sleep(0.01)
     killed_midway = proc.poll() is None
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert killed_midway, "the build finished before it could be killed; make the world bigger"
-    done = len(list((out / "shards").glob("*.parquet")))
+    done = len(list((out / "records").glob("*.json")))
     assert 1 <= done < 3
     result = CliRunner().invoke(cli, build_args(world, out))
     assert result.exit_code == 0, result.output
     assert f"{3 - done} built, {done} resumed" in result.output
     assert read_rows(out) == read_rows(reference_build)
-    assert not list((out / "shards").glob(".*"))
+    assert not [p for sub in ("shards", "verdicts", "records") for p in (out / sub).glob(".*")]
 
 
 class _NaNForOneImage:
@@ -164,10 +164,10 @@ def test_bad_inputs_become_error_rows_and_the_rest_is_labelled(world, tmp_path, 
     (root / missing).unlink()
     (root / corrupt).write_bytes(b"\xff\xd8\xff garbage, not a JPEG")
 
-    import labelgen.executors as ex
+    import labelgen.scene_task as st
 
-    real_open_model = ex.open_model
-    monkeypatch.setattr(ex, "open_model", lambda req: _NaNForOneImage(real_open_model(req), nan_image))
+    real_open_model = st.open_model
+    monkeypatch.setattr(st, "open_model", lambda req: _NaNForOneImage(real_open_model(req), nan_image))
     out = tmp_path / "labels"
     result = CliRunner().invoke(cli, build_args(root, out))
     assert result.exit_code == 1, result.output

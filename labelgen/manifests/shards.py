@@ -318,17 +318,35 @@ def _writer_of(tmp: Path) -> str | None:
     return m.group(1) if m else None
 
 
+def _dead_local_writer(writer: str | None) -> bool:
+    """A writer of this host whose process is gone (a liveness test only ever on the same host)."""
+    if writer is None:
+        return False
+    host, _, pid = writer.rpartition("-")
+    if host != _WRITER.rpartition("-")[0] or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # exists but not ours
+        return False
+    return False
+
+
 def clean_stale_temporaries(folder: Path, max_age_s: float = STALE_TEMP_AGE_S, all_writers: bool = False) -> int:
-    """Remove temporaries of this writer (host and process), and of other writers only when older
-    than ``max_age_s`` (or all of them with ``all_writers``, as ``labelgen clean`` does); returns
-    how many were removed. Never a liveness test of another process (it may run on another host)."""
+    """Remove temporaries of this writer (host and process), of dead processes of this host, and
+    of other writers only when older than ``max_age_s`` (or all of them with ``all_writers``, as
+    ``labelgen clean`` does); returns how many were removed. Writers on other hosts (a shared
+    filesystem) are never tested for liveness: only their age counts."""
     n = 0
     folder = Path(folder)
     if not folder.is_dir():
         return 0
     now = time.time()
     for tmp in folder.glob(".*.tmp-*"):
-        mine = _writer_of(tmp) == _WRITER
+        writer = _writer_of(tmp)
+        mine = writer == _WRITER or _dead_local_writer(writer)
         try:
             old = now - tmp.stat().st_mtime > max_age_s
         except FileNotFoundError:
