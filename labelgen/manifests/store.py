@@ -244,12 +244,16 @@ def write_failure(out: Path, scene: str, message: str, label_sha256: str | None,
 # --- reading ---------------------------------------------------------------------------------
 
 
-def check_schema(meta: dict[str, Any], path: Path) -> None:
-    """Refuse a file of another schema version with a message naming the upgrade command."""
+def check_schema(meta: dict[str, Any], path: Path, out: Path | None = None) -> None:
+    """Refuse a file of another schema version with a message naming the upgrade command.
+
+    ``out`` is the build folder the message names; by default the folder above ``path``'s
+    (right for ``OUT/shards/*`` and ``OUT/verdicts/*``; pass it for ``OUT/manifest.json``)."""
     version = meta.get("schema_version")
     if version in READABLE_SCHEMA_VERSIONS:
         return
-    out = path.parent.parent
+    path = Path(path)
+    out = path.parent.parent if out is None else Path(out)
     if isinstance(version, int) and version < SCHEMA_VERSION:
         raise FolderSchemaError(
             f"{path}: written with labelgen schema version {version}, this labelgen reads version {SCHEMA_VERSION}; "
