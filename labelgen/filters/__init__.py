@@ -3,7 +3,8 @@
 Public: :func:`judge` (called by :func:`labelgen.pipeline.label_image` for every labelled image).
 
 Submodules: :mod:`labelgen.filters.metrics` (metric definitions), :mod:`labelgen.filters.rules`
-(rules, pattern mapping, ``[filter]`` config and packaged per-dataset defaults),
+(the rule table, pattern mapping, evaluation), ``defaults.toml`` (packaged
+per-dataset thresholds, read by :mod:`labelgen.thresholds`, which owns the ``[filter]`` schema),
 :mod:`labelgen.filters.calibrate` (percentile thresholds from a build, ``labelgen calibrate``),
 :mod:`labelgen.filters.refilter` (``labelgen build --refilter``).
 

@@ -1,29 +1,23 @@
-"""Threshold rules and failure-pattern attribution, plus the ``[filter]`` config.
+"""Threshold rules and failure-pattern attribution, driven by one table (:data:`RULES_TABLE`).
 
-Public: :data:`RULES`, :data:`PATTERNS`, :data:`THRESHOLD_KEYS`, :data:`REJECT_KEYS`,
-:data:`ATTRIBUTION_KEYS`, :data:`RULE_PATTERNS`, :func:`packaged_defaults`,
-:func:`normalise_filter_config`, :func:`thresholds_for`, :func:`evaluate`, :class:`Verdicts`,
-:func:`verdict_row`.
+Public: :class:`Rule`, :data:`RULES_TABLE`, :data:`SIGNALS_TABLE`, :data:`RULES`, :data:`PATTERNS`,
+:data:`PATTERN_NAMES`, :data:`RULE_PATTERNS`, :data:`RULE_INPUTS`, :func:`rule`,
+:func:`evaluate`, :class:`Verdicts`, :func:`verdict_row`, :func:`rules_markdown`; re-exported from :mod:`labelgen.thresholds`: :data:`THRESHOLD_KEYS`,
+:data:`REJECT_KEYS`, :data:`ATTRIBUTION_KEYS`, :func:`packaged_defaults`,
+:func:`normalise_filter_config`, :func:`thresholds_for`.
 
-Rules (stable ids; each fires on one metric; a missing metric (null/NaN) never fires its rule):
+:data:`RULES_TABLE` is the one description of the rules: :func:`evaluate` applies it,
+``labelgen calibrate`` (:mod:`labelgen.filters.calibrate`) derives the bounds it proposes from it,
+``labelgen audit`` lists, plots and ranks by it, and ``docs/filters.md`` holds its Markdown
+(:func:`rules_markdown`). Each rule fires on one metric (``kind`` ``min``: ``metric < key``;
+``max``: ``metric > key``; ``bounds``: outside ``[lo, hi]``; ``flag``: the column is true). A
+missing metric (null/NaN) never fires its rule: the rule is *not applicable* to that image
+(:attr:`Verdicts.not_applicable`); so are the scale and shift rules for a degenerate alignment,
+whose identity result (1, 0) says nothing. ``accepted`` is false exactly when at least one rule
+fired. Rule ids are stable (they are stored in the shards' ``reasons``).
 
-=======================  ===========================================================  =========
-rule id                  fires when                                                   pattern
-=======================  ===========================================================  =========
-``low_overlap``          ``overlap < overlap_min``                                    a or b
-``high_abs_rel``         ``abs_rel > abs_rel_max``                                    b, c or d
-``low_delta1``           ``delta1 < delta1_min``                                      b, c or d
-``scale_out_of_bounds``  ``scale < scale_min or scale > scale_max`` (not degenerate)  e
-``shift_out_of_bounds``  ``shift < shift_min or shift > shift_max`` (not degenerate)  e
-``few_lidar_points``     ``lidar_points < lidar_points_min``                          e
-``low_uv_spread``        ``uv_spread < uv_spread_min``                                e
-``degenerate_alignment`` the alignment was degenerate                                 e
-=======================  ===========================================================  =========
-
-``accepted`` is false exactly when at least one rule fired.
-
-Pattern mapping (the image-quality signals only attribute, they never reject):
-``bad_exposure = exposure > exposure_max``, ``blurred = sharpness < sharpness_min``, and
+Pattern mapping (the image-quality signals of :data:`SIGNALS_TABLE` only attribute, they never
+reject): ``bad_exposure = exposure > exposure_max``, ``blurred = sharpness < sharpness_min``, and
 ``bad_depth = high_abs_rel or low_delta1``:
 
 * (a) semantic misinterpretation: ``low_overlap and not bad_exposure``
@@ -35,206 +29,164 @@ Pattern mapping (the image-quality signals only attribute, they never reject):
 
 (d) requires normal exposure because a clipped image also loses its Laplacian energy: it would
 look blurred, and the exposure is the better explanation. An image can carry several patterns.
+A rule's ``patterns`` lists the patterns it can lead to; the tests check it against
+:func:`evaluate`.
 
-Config: the packaged ``defaults.toml`` holds one table per dataset (DVGT's published values) and a
-``default`` table for datasets without their own. A user's ``[filter]`` table may set threshold
-keys directly (they apply to every dataset) and/or in per-dataset sub-tables
-(``[filter.nuscenes]``, which win). :func:`normalise_filter_config` returns the effective
-thresholds of every dataset, ``{dataset: {key: float}}``; it is idempotent, so its output is a valid
-input (this is what shard metadata and ``OUT/config.toml`` record).
+The ``[filter]`` config (keys, ranges, packaged per-dataset defaults) is :mod:`labelgen.thresholds`.
 """
 
 from __future__ import annotations
 
-import math
-import sys
 from collections.abc import Mapping
-from dataclasses import dataclass
-from functools import lru_cache
-from importlib import resources
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from labelgen.filters.metrics import METRIC_NAMES
+from labelgen.thresholds import (
+    ATTRIBUTION_KEYS,
+    REJECT_KEYS,
+    THRESHOLD_KEYS,
+    THRESHOLD_SPECS,
+    normalise_filter_config,
+    packaged_defaults,
+    thresholds_for,
+)
 
 __all__ = [
+    "Rule",
+    "RULES_TABLE",
+    "SIGNALS_TABLE",
     "RULES",
     "PATTERNS",
+    "PATTERN_NAMES",
+    "RULE_PATTERNS",
+    "RULE_INPUTS",
     "THRESHOLD_KEYS",
     "REJECT_KEYS",
     "ATTRIBUTION_KEYS",
-    "RULE_PATTERNS",
+    "rule",
     "packaged_defaults",
     "normalise_filter_config",
     "thresholds_for",
     "evaluate",
     "Verdicts",
     "verdict_row",
+    "rules_markdown",
 ]
 
-RULES = (
-    "low_overlap",
-    "high_abs_rel",
-    "low_delta1",
-    "scale_out_of_bounds",
-    "shift_out_of_bounds",
-    "few_lidar_points",
-    "low_uv_spread",
-    "degenerate_alignment",
-)
-PATTERNS = ("a", "b", "c", "d", "e")
-# Which patterns each rule can lead to (for documentation and reports; `evaluate` is the truth).
-RULE_PATTERNS = {
-    "low_overlap": "ab",
-    "high_abs_rel": "bcd",
-    "low_delta1": "bcd",
-    "scale_out_of_bounds": "e",
-    "shift_out_of_bounds": "e",
-    "few_lidar_points": "e",
-    "low_uv_spread": "e",
-    "degenerate_alignment": "e",
-}
-REJECT_KEYS = (
-    "abs_rel_max",
-    "delta1_min",
-    "scale_min",
-    "scale_max",
-    "shift_min",
-    "shift_max",
-    "overlap_min",
-    "lidar_points_min",
-    "uv_spread_min",
-)
-ATTRIBUTION_KEYS = ("exposure_max", "sharpness_min")
-THRESHOLD_KEYS = REJECT_KEYS + ATTRIBUTION_KEYS
-# Keys whose value is a share in [0, 1] or a percentage in [0, 100]; others are free numbers.
-_RANGES = {"delta1_min": (0.0, 1.0), "exposure_max": (0.0, 1.0), "overlap_min": (0.0, 100.0)}
-_PAIRS = (("scale_min", "scale_max"), ("shift_min", "shift_max"))
-DEFAULT_TABLE = "default"
+RuleKind = Literal["min", "max", "bounds", "flag"]
 
 
-def _config_error(msg: str) -> Exception:
-    from labelgen.config import ConfigError  # lazy: labelgen.config imports this module lazily too
+@dataclass(frozen=True)
+class Rule:
+    """One rule (or, in :data:`SIGNALS_TABLE`, one attribution signal).
 
-    return ConfigError(msg)
-
-
-@lru_cache(maxsize=1)
-def _packaged() -> dict[str, dict[str, float]]:
-    text = resources.files("labelgen.filters").joinpath("defaults.toml").read_text()
-    data = tomllib.loads(text)
-    return {name: {k: float(v) for k, v in table.items()} for name, table in data.items()}
-
-
-def packaged_defaults() -> dict[str, dict[str, float]]:
-    """The packaged per-dataset thresholds (a copy): ``{dataset or 'default': {key: value}}``."""
-    return {name: dict(t) for name, t in _packaged().items()}
-
-
-def _known_datasets() -> list[str]:
-    names = set(_packaged())
-    try:
-        from labelgen.adapters import _MODULES
-
-        names |= set(_MODULES)
-    except ImportError:  # pragma: no cover - adapters are part of the package
-        pass
-    return sorted(names)
-
-
-def _number(key: str, value: Any) -> float:
-    # bool is an int in Python; `true` is not a threshold.
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _config_error(f"filter key {key!r} must be a number, not {value!r}")
-    value = float(value)
-    if math.isnan(value):
-        raise _config_error(f"filter key {key!r} is NaN; use a number (inf or -inf disables a bound)")
-    return value
-
-
-def _check_table(prefix: str, table: Mapping[str, Any]) -> dict[str, float]:
-    out = {}
-    for key, value in table.items():
-        name = f"{prefix}.{key}"
-        if key not in THRESHOLD_KEYS:
-            raise _config_error(f"unknown filter key {name!r}; known keys: {', '.join(THRESHOLD_KEYS)}")
-        out[key] = _number(name, value)
-    return out
-
-
-def normalise_filter_config(d: Mapping[str, Any] | None) -> dict[str, dict[str, float]]:
-    """Merge the packaged per-dataset defaults with a user's ``[filter]`` table and validate.
-
-    Returns ``{dataset: {threshold key: float}}`` for every known dataset and ``default``.
-    Raises :class:`labelgen.config.ConfigError` naming the key for an unknown key or dataset,
-    a non-numeric or NaN value, a share/percentage out of range, or a lower bound above its
-    upper bound.
+    ``metric``: the column it reads; ``kind``: ``min`` (fires when ``metric < threshold_keys[0]``),
+    ``max`` (``metric > threshold_keys[0]``), ``bounds`` (``metric < threshold_keys[0]`` or
+    ``metric > threshold_keys[1]``) or ``flag`` (the boolean column is true; no key);
+    ``patterns``: the failure patterns it can lead to; ``doc``: one line for reports and docs;
+    ``judged_when_degenerate``: false for rules on the alignment's own result.
     """
-    d = dict(d or {})
-    known = _known_datasets()
-    flat: dict[str, Any] = {}
-    tables: dict[str, Mapping[str, Any]] = {}
-    for key, value in d.items():
-        if isinstance(value, Mapping):
-            if key not in known:
-                raise _config_error(
-                    f"unknown filter table [filter.{key}]; per-dataset tables are: {', '.join(known)} "
-                    f"(threshold keys: {', '.join(THRESHOLD_KEYS)})"
-                )
-            tables[key] = value
-        else:
-            flat[key] = value
-    flat_checked = _check_table("filter", flat)
-    packaged = _packaged()
-    out: dict[str, dict[str, float]] = {}
-    for name in known:
-        merged = dict(packaged.get(name, packaged[DEFAULT_TABLE]))
-        # where each value came from, so an inconsistency names the key the user wrote
-        origin = {k: f"filter.{name}.{k} (packaged default)" for k in merged}
-        merged.update(flat_checked)
-        origin.update({k: f"filter.{k}" for k in flat_checked})
-        own = _check_table(f"filter.{name}", tables.get(name, {}))
-        merged.update(own)
-        origin.update({k: f"filter.{name}.{k}" for k in own})
-        missing = [k for k in THRESHOLD_KEYS if k not in merged]
-        if missing:  # pragma: no cover - the packaged file is complete
-            raise _config_error(f"filter.{name}: no value for {', '.join(missing)} (packaged defaults incomplete)")
-        for key, (lo, hi) in _RANGES.items():
-            if not lo <= merged[key] <= hi:
-                raise _config_error(f"filter key {origin[key]!r} = {merged[key]} must be in [{lo:g}, {hi:g}]")
-        for lo_key, hi_key in _PAIRS:
-            if merged[lo_key] > merged[hi_key]:
-                raise _config_error(
-                    f"filter key {origin[lo_key]!r} = {merged[lo_key]} is above {origin[hi_key]!r} = "
-                    f"{merged[hi_key]} (dataset {name}); the lower bound must not exceed the upper bound"
-                )
-        out[name] = {k: merged[k] for k in THRESHOLD_KEYS}
-    return out
+
+    id: str
+    metric: str
+    kind: RuleKind
+    threshold_keys: tuple[str, ...]
+    patterns: str
+    doc: str
+    judged_when_degenerate: bool = True
+
+    def __post_init__(self) -> None:
+        n_keys = {"min": 1, "max": 1, "bounds": 2, "flag": 0}[self.kind]
+        if len(self.threshold_keys) != n_keys:
+            raise ValueError(f"rule {self.id}: kind {self.kind!r} takes {n_keys} threshold keys")
+        for key in self.threshold_keys:
+            if THRESHOLD_SPECS[key].metric != self.metric:
+                raise ValueError(f"rule {self.id}: {key} bounds {THRESHOLD_SPECS[key].metric}, not {self.metric}")
+
+    def fires(self, values: np.ndarray, thresholds: Mapping[str, float]) -> np.ndarray:
+        """Where the rule fires on ``values`` (float, NaN = missing; a flag fires on 1.0)."""
+        with np.errstate(invalid="ignore"):
+            if self.kind == "flag":
+                return values == 1.0
+            if self.kind == "min":
+                return values < thresholds[self.threshold_keys[0]]
+            if self.kind == "max":
+                return values > thresholds[self.threshold_keys[0]]
+            lo, hi = self.threshold_keys
+            return (values < thresholds[lo]) | (values > thresholds[hi])
+
+    def condition(self) -> str:
+        """The firing condition as text, e.g. ``abs_rel > abs_rel_max``."""
+        k = self.threshold_keys
+        if self.kind == "flag":
+            return f"{self.metric} is true"
+        if self.kind == "min":
+            return f"{self.metric} < {k[0]}"
+        if self.kind == "max":
+            return f"{self.metric} > {k[0]}"
+        return f"{self.metric} < {k[0]} or {self.metric} > {k[1]}"
 
 
-def thresholds_for(filter_cfg: Mapping[str, Any] | None, dataset: str | None) -> dict[str, float]:
-    """The effective thresholds of ``dataset`` from a (raw or normalised) ``[filter]`` table."""
-    cfg = dict(filter_cfg or {})
-    # Already normalised configs (every Config from load_config) skip re-validation.
-    normalised = set(cfg) == set(_known_datasets()) and all(
-        isinstance(v, Mapping) and set(v) == set(THRESHOLD_KEYS) for v in cfg.values()
-    )
-    if not normalised:
-        cfg = normalise_filter_config(cfg)
-    table = cfg.get(dataset) if dataset in cfg else cfg[DEFAULT_TABLE]
-    return {k: float(table[k]) for k in THRESHOLD_KEYS}
+RULES_TABLE: tuple[Rule, ...] = (
+    Rule("low_overlap", "overlap", "min", ("overlap_min",), "ab",
+         "the model's valid mask misses LiDAR pixels (sky or void where there is a surface)"),
+    Rule("high_abs_rel", "abs_rel", "max", ("abs_rel_max",), "bcd",
+         "the aligned depth disagrees with LiDAR on average"),
+    Rule("low_delta1", "delta1", "min", ("delta1_min",), "bcd",
+         "too few LiDAR pixels within 25 % of the aligned depth"),
+    Rule("scale_out_of_bounds", "scale", "bounds", ("scale_min", "scale_max"), "e",
+         "the alignment's scale is implausible", judged_when_degenerate=False),
+    Rule("shift_out_of_bounds", "shift", "bounds", ("shift_min", "shift_max"), "e",
+         "the alignment's shift is implausible", judged_when_degenerate=False),
+    Rule("few_lidar_points", "lidar_points", "min", ("lidar_points_min",), "e",
+         "too few LiDAR pixels to trust the alignment"),
+    Rule("low_uv_spread", "uv_spread", "min", ("uv_spread_min",), "e",
+         "the LiDAR pixels cover too small a part of the image"),
+    Rule("degenerate_alignment", "degenerate", "flag", (), "e",
+         "the alignment could not determine scale and shift"),
+)  # fmt: skip
+# Attribution signals: evaluated like rules, they never reject; they pick the pattern.
+SIGNALS_TABLE: tuple[Rule, ...] = (
+    Rule("bad_exposure", "exposure", "max", ("exposure_max",), "", "a large share of clipped grey values"),
+    Rule("blurred", "sharpness", "min", ("sharpness_min",), "", "little Laplacian energy (blur)"),
+)
+RULES: tuple[str, ...] = tuple(r.id for r in RULES_TABLE)
+PATTERNS = ("a", "b", "c", "d", "e")
+PATTERN_NAMES: dict[str, str] = {
+    "a": "semantic misinterpretation",
+    "b": "photometric instability",
+    "c": "structural ambiguity",
+    "d": "motion artifacts",
+    "e": "alignment ill-conditioning",
+}
+# Which patterns each rule can lead to (for documentation and reports; `evaluate` is the truth).
+RULE_PATTERNS: dict[str, str] = {r.id: r.patterns for r in RULES_TABLE}
+# Columns the rules and signals read (shard columns; also what calibrate and re-judging load).
+RULE_INPUTS: tuple[str, ...] = (*METRIC_NAMES, "scale", "shift", "degenerate")
+_BY_ID = {r.id: r for r in RULES_TABLE + SIGNALS_TABLE}
+
+
+def rule(rule_id: str) -> Rule:
+    """The :class:`Rule` (or signal) with id ``rule_id``; ``KeyError`` for an unknown id."""
+    return _BY_ID[rule_id]
 
 
 @dataclass
 class Verdicts:
-    """Vectorised verdicts of N images: ``fired`` (N, len(RULES)) and ``patterns`` (N, 5) booleans."""
+    """Vectorised verdicts of N images, booleans: ``fired`` (N, len(RULES)), ``patterns`` (N, 5),
+    ``not_applicable`` (N, len(RULES): the rule could not judge the image, its metric is missing or,
+    for scale/shift, the alignment is degenerate; such a rule never fires)."""
 
     fired: np.ndarray
     patterns: np.ndarray
+    not_applicable: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.not_applicable is None:
+            self.not_applicable = np.zeros_like(self.fired, dtype=bool)
 
     @property
     def accepted(self) -> np.ndarray:
@@ -246,76 +198,87 @@ class Verdicts:
     def pattern_list(self, i: int) -> list[str]:
         return [p for p, f in zip(PATTERNS, self.patterns[i]) if f]
 
+    def not_applicable_list(self, i: int) -> list[str]:
+        return [r for r, f in zip(RULES, self.not_applicable[i]) if f]
+
     def rule_counts(self) -> dict[str, int]:
         return {r: int(n) for r, n in zip(RULES, self.fired.sum(axis=0))}
 
+    def not_applicable_counts(self) -> dict[str, int]:
+        return {r: int(n) for r, n in zip(RULES, self.not_applicable.sum(axis=0))}
 
-def _col(metrics: Mapping[str, Any], name: str, n: int | None) -> np.ndarray:
+
+def _col(metrics: Mapping[str, Any], name: str, n: int) -> np.ndarray:
     value = metrics.get(name)
     if value is None:
-        return np.full(n or 1, np.nan)
+        return np.full(n, np.nan)
     # None entries become NaN, so missing metrics never fire (comparisons with NaN are False).
     arr = np.asarray(value if np.ndim(value) else [value], dtype=np.float64)
-    return np.broadcast_to(arr, (n or arr.size,))
-
-
-# Metric columns the rules read (shard columns; also what calibrate and refilter load).
-RULE_INPUTS = (
-    "overlap",
-    "abs_rel",
-    "delta1",
-    "lidar_points",
-    "uv_spread",
-    "exposure",
-    "sharpness",
-    "scale",
-    "shift",
-    "degenerate",
-)
+    return np.broadcast_to(arr, (n,))
 
 
 def evaluate(metrics: Mapping[str, Any], thresholds: Mapping[str, float]) -> Verdicts:
     """Apply the rules and the pattern mapping to N images at once.
 
-    ``metrics`` maps ``overlap, abs_rel, delta1, lidar_points, uv_spread, exposure, sharpness,
-    scale, shift, degenerate`` to scalars or length-N sequences (``None`` = missing); other keys
-    (e.g. the rest of a shard row) are ignored.
+    ``metrics`` maps the :data:`RULE_INPUTS` (``overlap, abs_rel, delta1, lidar_points, uv_spread,
+    exposure, sharpness, scale, shift, degenerate``) to scalars or length-N sequences (``None`` or
+    NaN = missing; an absent ``degenerate`` means not degenerate); other keys (e.g. the rest of a
+    shard row) are ignored. ``thresholds``: every key of :data:`THRESHOLD_KEYS`.
     """
     lengths = {np.size(metrics[k]) for k in RULE_INPUTS if metrics.get(k) is not None and np.ndim(metrics[k])}
     if len(lengths) > 1:
         raise ValueError(f"evaluate: metric columns have different lengths {sorted(lengths)}")
     n = lengths.pop() if lengths else 1
-    c = {k: _col(metrics, k, n) for k in RULE_INPUTS if k != "degenerate"}
-    deg_raw = metrics.get("degenerate")
-    deg = np.zeros(n, bool) if deg_raw is None else _col(metrics, "degenerate", n) == 1.0
-    t = thresholds
-    with np.errstate(invalid="ignore"):
-        low_overlap = c["overlap"] < t["overlap_min"]
-        high_abs_rel = c["abs_rel"] > t["abs_rel_max"]
-        low_delta1 = c["delta1"] < t["delta1_min"]
-        # A degenerate result carries the identity (1, 0); its bounds say nothing.
-        scale_oob = ~deg & ((c["scale"] < t["scale_min"]) | (c["scale"] > t["scale_max"]))
-        shift_oob = ~deg & ((c["shift"] < t["shift_min"]) | (c["shift"] > t["shift_max"]))
-        few = c["lidar_points"] < t["lidar_points_min"]
-        spread = c["uv_spread"] < t["uv_spread_min"]
-        bad_exposure = c["exposure"] > t["exposure_max"]
-        blurred = c["sharpness"] < t["sharpness_min"]
-    fired = np.stack([low_overlap, high_abs_rel, low_delta1, scale_oob, shift_oob, few, spread, deg], axis=1)
-    bad_depth = high_abs_rel | low_delta1
+    cols = {k: _col(metrics, k, n) for k in RULE_INPUTS}
+    if metrics.get("degenerate") is None:
+        cols["degenerate"] = np.zeros(n)
+    deg = cols["degenerate"] == 1.0
+    fired = np.zeros((n, len(RULES_TABLE)), bool)
+    na = np.zeros((n, len(RULES_TABLE)), bool)
+    for j, r in enumerate(RULES_TABLE):
+        values = cols[r.metric]
+        fired[:, j] = r.fires(values, thresholds)
+        na[:, j] = np.isnan(values)
+        if not r.judged_when_degenerate:
+            fired[:, j] &= ~deg
+            na[:, j] |= deg
+    f = {r.id: fired[:, j] for j, r in enumerate(RULES_TABLE)}
+    bad_exposure, blurred = (s.fires(cols[s.metric], thresholds) for s in SIGNALS_TABLE)
+    bad_depth = f["high_abs_rel"] | f["low_delta1"]
+    alignment = np.zeros(n, bool)
+    for r in RULES_TABLE:
+        if r.patterns == "e":
+            alignment |= f[r.id]
     pat = np.stack(
         [
-            low_overlap & ~bad_exposure,
-            bad_exposure & (low_overlap | bad_depth),
+            f["low_overlap"] & ~bad_exposure,
+            bad_exposure & (f["low_overlap"] | bad_depth),
             bad_depth & ~bad_exposure & ~blurred,
             bad_depth & ~bad_exposure & blurred,
-            scale_oob | shift_oob | few | spread | deg,
+            alignment,
         ],
         axis=1,
     )
-    return Verdicts(fired=fired, patterns=pat)
+    return Verdicts(fired=fired, patterns=pat, not_applicable=na)
 
 
 def verdict_row(metrics: Mapping[str, Any], thresholds: Mapping[str, float]) -> dict[str, Any]:
     """``{accepted, reasons, patterns}`` of one image (scalar metrics)."""
     v = evaluate(metrics, thresholds)
     return {"accepted": bool(v.accepted[0]), "reasons": v.reasons(0), "patterns": v.pattern_list(0)}
+
+
+def rules_markdown() -> str:
+    """The Markdown table of :data:`RULES_TABLE` and :data:`SIGNALS_TABLE` (as in ``docs/filters.md``)."""
+    lines = [
+        "| rule id | fires when | threshold keys | patterns | meaning |",
+        "|---|---|---|---|---|",
+    ]
+    for r in RULES_TABLE:
+        cond = f"`{r.condition()}`" + ("" if r.judged_when_degenerate else " (not judged when `degenerate`)")
+        keys = ", ".join(f"`{k}`" for k in r.threshold_keys) or "-"
+        lines.append(f"| `{r.id}` | {cond} | {keys} | {', '.join(r.patterns)} | {r.doc} |")
+    for s in SIGNALS_TABLE:
+        keys = ", ".join(f"`{k}`" for k in s.threshold_keys)
+        lines.append(f"| `{s.id}` (signal, never rejects) | `{s.condition()}` | {keys} | - | {s.doc} |")
+    return "\n".join(lines) + "\n"
