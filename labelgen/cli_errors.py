@@ -34,7 +34,7 @@ class CliError(click.ClickException):
     exit_code = EXIT_USER_ERROR
 
     def show(self, file: IO[Any] | None = None) -> None:
-        click.echo(f"labelgen: error: {self.format_message()}", file=file or click.get_text_stream("stderr"))
+        click.echo(f"labelgen: error: {self.format_message()}", file=file, err=True)
 
 
 def _one_line(message: str) -> str:
