@@ -1,7 +1,7 @@
 """The error base class of labelgen (a leaf module: nothing of labelgen is imported here).
 
-Public: :class:`LabelgenError`, :class:`ConfigError`. :class:`BuildFolderError`, :class:`StorageError`,
-:func:`os_error_message`.
+Public: :class:`LabelgenError`, :class:`ConfigError`, :class:`BuildFolderError`,
+:class:`StorageError`, :func:`os_error_message`.
 
 Every user-facing error derives from :class:`LabelgenError`; its message is one line that names
 the file or key at fault and the fix. The command line catches exactly this class (and
@@ -12,7 +12,7 @@ Each part of labelgen has its own subclass, which also keeps the builtin base it
 ``except ValueError`` / ``except RuntimeError`` callers keep working: ``ConfigError``
 (ValueError), ``DatasetError`` (RuntimeError), ``ModelSpecError`` (ValueError),
 ``ModelLoadError`` and ``DepthModelError`` (RuntimeError), ``CodecError`` and ``ReaderError``
-(ValueError), ... The generic ones live here.
+(ValueError), ``RayExecutorError`` (RuntimeError), ... The ones shared by several parts live here.
 """
 
 from __future__ import annotations
