@@ -11,6 +11,7 @@ from __future__ import annotations
 import calendar
 import json
 import math
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -294,7 +295,9 @@ def test_unknown_option_is_refused_listing_the_known_ones(gen) -> None:
     ],
 )
 def test_bad_option_value_is_a_one_line_dataset_error(gen, key, value, expect) -> None:
-    with pytest.raises(DatasetError, match=rf"^kitti option {key}={value!r}: expected .*{expect}") as info:
+    with pytest.raises(
+        DatasetError, match=rf"^kitti option {key}={re.escape(repr(value))}: expected .*{expect}"
+    ) as info:
         open_adapter("kitti", gen.root, options={key: value})
     assert "\n" not in str(info.value)
     with pytest.raises(DatasetError, match=rf"kitti option {key}="):  # Options built directly are checked too
