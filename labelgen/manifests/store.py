@@ -156,7 +156,7 @@ def write_scene_verdicts(
 ) -> dict[str, Any]:
     """Write ``OUT/verdicts/<name>.parquet``; returns the record's ``verdicts`` entry."""
     out = Path(out)
-    written = write_verdicts(verdict_path(out, scene), verdict_rows, {"scene": scene, **verdict_meta})
+    written = write_verdicts(verdict_path(out, scene), verdict_rows, {**verdict_meta, "scene": scene})
     return {
         **written.record(out),
         "verdict_sha256": verdict_meta.get("verdict_sha256"),
@@ -203,7 +203,7 @@ def write_scene(
             yield row
 
     shard: WrittenFile = write_shard(
-        shard_path(out, scene), label_rows(), {"scene": scene, **label_meta}, row_group_rows=row_group_rows
+        shard_path(out, scene), label_rows(), {**label_meta, "scene": scene}, row_group_rows=row_group_rows
     )
     verdict_rows = given if judge is None else judge(columns)
     errors = [e is not None for e in columns["error"]]
