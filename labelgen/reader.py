@@ -1,22 +1,32 @@
 """Trainer-side reader of a labelgen build: rows, depth labels and point maps, with pushdown.
 
 Public: :class:`LabelSet` (``scenes``, ``rows``, ``decode_depth``, ``decode_lidar``, ``read_image``,
-``point_map``, ``reference_pose``, ``frame_poses``, ``stats``), :class:`Row`, :class:`ReadStats`,
-:class:`ReaderError`, :class:`SchemaVersionError`, ``SUPPORTED_SCHEMA_VERSIONS``, ``BLOB_COLUMNS``,
-:func:`row_K`, :func:`row_T`.
+``point_map``, ``reference_pose``, ``frame_poses``, ``scene_table``, ``stats``), :class:`Row`,
+:class:`ReadStats`, :class:`ReaderError`, :class:`SchemaVersionError`, ``SUPPORTED_SCHEMA_VERSIONS``,
+``BLOB_COLUMNS``, :func:`row_K`, :func:`row_T`.
+
+A build (schema version 2) keeps, per scene, a **label shard** ``OUT/shards/<name>.parquet``
+(identity, geometry, depth blobs, alignment, metrics, error) and a small **verdict table**
+``OUT/verdicts/<name>.parquet`` (``accepted``, ``reasons``, ``patterns`` keyed by
+``(scene, frame_index, camera)``). A :class:`LabelSet` joins them: every row carries the label
+columns of its shard plus the *current* verdict columns, so re-judging a build (new thresholds,
+``labelgen build --refilter``) changes what ``accepted_only=True`` selects without touching a shard.
 
 ``LabelSet(OUT)`` trusts nothing it has not checked: the manifest must exist and carry a supported
-``schema_version``, every shard it lists must exist with the recorded size, and every shard's own
-Parquet metadata (key ``labelgen``) must carry a supported ``schema_version`` (only footers are
-read for this). Rows come back as :class:`Row` mappings keyed by the shard's column names; the
-blob columns (``depth``, ``lidar_depth``, ``image``) are fetched from Parquet only when a row's
-blob is accessed, one row group's column chunk at a time (cached), so listing or filtering rows
-never reads label bytes.
+``schema_version``, every shard and verdict table it lists must exist with the recorded size, and
+every shard's own Parquet metadata (key ``labelgen``) must carry a supported ``schema_version``
+(only footers are read for this). A folder of an older schema version is refused with a one-line
+message naming ``labelgen upgrade OUT``. Rows come back as :class:`Row` mappings; the blob columns
+(``depth``, ``lidar_depth``, ``image``) are fetched from Parquet only when a row's blob is accessed,
+one row group's column chunk at a time (cached), so listing or filtering rows never reads label
+bytes. A scene's verdict table (a few kilobytes) is read once, when the scene's rows are first
+needed, and aligned with its shard's rows on the key (cached).
 
 Selection (``rows(scene=..., dataset=..., split=..., accepted_only=True, cameras=[...], ...)``) is
-pushed down twice: the scene picks shard files from the manifest (other shards are not opened),
-and every other predicate is checked against the row-group min/max/null statistics the writer
-stores, so row groups that cannot match are not read at all; the rows of the surviving groups are
+pushed down three times: the scene picks shard files from the manifest (other shards are not
+opened), label predicates are checked against the row-group min/max/null statistics the writer
+stores, and verdict predicates (``accepted``) against the scene's verdicts aligned to the row
+groups, so row groups that cannot match are not read at all; the rows of the surviving groups are
 then filtered exactly. :attr:`LabelSet.stats` counts row groups and bytes actually read.
 
 Geometry (docs/schema.md states the same): pixel ``(i, j)`` covers ``[i, i+1) x [j, j+1)``;
@@ -47,9 +57,18 @@ import pyarrow.parquet as pq
 from labelgen.errors import LabelgenError
 from labelgen.geometry import inv_T, unproject_depth
 from labelgen.manifests.codec import CodecError, decode_depth_png16
-from labelgen.manifests.manifest import load_manifest
-from labelgen.manifests.schema import COLUMNS, SCHEMA_VERSION
+from labelgen.manifests.manifest import MANIFEST_NAME, load_manifest
+from labelgen.manifests.schema import (
+    BLOB_COLUMNS,
+    COLUMNS,
+    KEY,
+    READABLE_SCHEMA_VERSIONS,
+    REQUIRED_COLUMNS,
+    VERDICT_FIELDS,
+    verdict_schema,
+)
 from labelgen.manifests.shards import META_KEY, file_sha256
+from labelgen.manifests.store import FolderSchemaError, check_schema
 
 __all__ = [
     "LabelSet",
@@ -63,12 +82,14 @@ __all__ = [
     "row_T",
 ]
 
-SUPPORTED_SCHEMA_VERSIONS: tuple[int, ...] = (SCHEMA_VERSION,)
-BLOB_COLUMNS: tuple[str, ...] = ("depth", "lidar_depth", "image")
+SUPPORTED_SCHEMA_VERSIONS: tuple[int, ...] = READABLE_SCHEMA_VERSIONS
 POINT_FRAMES = ("camera", "ego", "world", "reference")
-# Columns every reader feature relies on; a shard missing one is not a labelgen shard we can read.
-_REQUIRED = ("scene", "frame_index", "camera", "image_path", "width", "height", "K", "T_ego_cam", "T_world_ego")
 _SCHEMA_COLUMNS = frozenset(COLUMNS)
+# Verdict columns a predicate can test (the list columns reasons/patterns are not filterable).
+_VERDICT_FILTERABLE = frozenset(
+    f.name for f in verdict_schema() if f.name in VERDICT_FIELDS and not pa.types.is_nested(f.type)
+)
+_VERDICT_TYPES = {f.name: f.type for f in verdict_schema()}
 _FILTER_ALIASES = {"cameras": "camera", "scenes": "scene"}
 _BLOB_CACHE_ENTRIES = 8  # (shard, row group, column) chunks kept; a clip touches a few groups
 
@@ -77,8 +98,10 @@ class ReaderError(LabelgenError, ValueError):
     """A build folder, shard or row cannot be read as asked; the message names the file and the fix."""
 
 
-class SchemaVersionError(ReaderError):
-    """A manifest or shard was written with a schema version this labelgen does not read."""
+class SchemaVersionError(ReaderError, FolderSchemaError):
+    """A manifest, shard or verdict table was written with a schema version this labelgen does not
+    read; the message names the file and ``labelgen upgrade OUT`` (older versions) or says to
+    upgrade labelgen (newer ones)."""
 
 
 @dataclass
@@ -86,19 +109,23 @@ class ReadStats:
     """What a :class:`LabelSet` actually read (counts since creation or :meth:`reset`).
 
     ``row_groups_read``: row groups whose non-blob columns were read to select rows;
-    ``row_groups_pruned``: row groups skipped from their statistics alone; ``blob_chunks_read``:
-    (row group, blob column) chunks read; ``parquet_bytes``: compressed bytes of every column
-    chunk read; ``image_file_bytes``: bytes of images read from the dataset root.
+    ``row_groups_pruned``: row groups skipped from their statistics (or the scene's verdicts)
+    alone; ``blob_chunks_read``: (row group, blob column) chunks read; ``verdict_tables_read``:
+    scenes whose verdict table was read (once per scene, then cached); ``parquet_bytes``:
+    compressed bytes of every column chunk read (shards and verdict tables);
+    ``image_file_bytes``: bytes of images read from the dataset root.
     """
 
     row_groups_read: int = 0
     row_groups_pruned: int = 0
     blob_chunks_read: int = 0
+    verdict_tables_read: int = 0
     parquet_bytes: int = 0
     image_file_bytes: int = 0
 
     def reset(self) -> None:
         self.row_groups_read = self.row_groups_pruned = self.blob_chunks_read = 0
+        self.verdict_tables_read = 0
         self.parquet_bytes = self.image_file_bytes = 0
 
     @property
@@ -107,7 +134,9 @@ class ReadStats:
 
 
 class Row(Mapping[str, Any]):
-    """One shard row as a read-only mapping; blob columns are read from the shard on first access.
+    """One image's row as a read-only mapping: the label columns of its shard plus its current
+    verdict (``accepted``, ``reasons``, ``patterns``); blob columns are read from the shard on
+    first access.
 
     ``row.shard`` is the shard path, ``row.row_group`` / ``row.index`` its position in the file.
     Non-blob values are plain Python (lists for ``K``, ``T_*``, ``reasons``...; ``None`` for null).
@@ -191,112 +220,183 @@ class _Shard:
     blob_columns: tuple[str, ...]
     meta_columns: list[str]
     group_offsets: list[int]
+    group_rows: list[int]
+    rows: int
+    verdict_path: Path
+    verdict_rel: str
+
+
+@dataclass
+class _Verdicts:
+    """A scene's verdict columns, aligned with its shard's rows (index = row number in the file)."""
+
+    columns: dict[str, list[Any]]
+
+    def table(self) -> pa.Table:
+        return pa.table({k: pa.array(v, type=_VERDICT_TYPES[k]) for k, v in self.columns.items()})
 
 
 class LabelSet:
-    """A finished labelgen build (``OUT`` with ``manifest.json`` and ``shards/``), read-only.
+    """A finished labelgen build (``OUT`` with ``manifest.json``, ``shards/`` and ``verdicts/``), read-only.
 
     Args:
         out: the build folder.
         image_root: where the dataset images live, overriding the ``root`` recorded in the shards
             (e.g. the dataset mounted at another path on a training cluster); unused for rows
             whose images were embedded (``labelgen build --embed-images``).
-        verify: also check every shard's sha256 against the manifest (reads every shard fully).
+        verify: also check the sha256 of every shard and verdict table against the manifest
+            (reads every file fully).
+        scenes: open only these scenes (their shards and verdict tables); others are not touched.
 
     Raises :class:`ReaderError` (or :class:`SchemaVersionError`) naming the file and the fix.
     A LabelSet is picklable (open files are not carried), so it can go to DataLoader workers.
     """
 
-    def __init__(self, out: str | Path, image_root: str | Path | None = None, verify: bool = False) -> None:
+    def __init__(
+        self,
+        out: str | Path,
+        image_root: str | Path | None = None,
+        verify: bool = False,
+        scenes: Iterable[str] | None = None,
+    ) -> None:
         self.out = Path(out)
         self.image_root = None if image_root is None else Path(image_root)
+        manifest_path = self.out / MANIFEST_NAME
         try:
             self.manifest = load_manifest(self.out)
         except FileNotFoundError as exc:
             raise ReaderError(str(exc)) from None
         except ValueError as exc:
-            raise ReaderError(f"{self.out / 'manifest.json'}: not valid JSON ({exc}); rebuild the manifest") from None
-        version = self.manifest.get("schema_version")
-        if version not in SUPPORTED_SCHEMA_VERSIONS:
-            raise SchemaVersionError(
-                f"{self.out / 'manifest.json'}: schema_version {version!r}, but this labelgen reads "
-                f"{_versions()}; install the labelgen version that wrote the build or rebuild the labels"
-            )
+            raise ReaderError(f"{manifest_path}: not valid JSON ({exc}); rebuild the manifest") from None
+        try:
+            check_schema(self.manifest, manifest_path, out=self.out)
+        except FolderSchemaError as exc:
+            raise SchemaVersionError(str(exc)) from None
         self.stats = ReadStats()
+        verdict_entries = self._verdict_entries()
+        entries = self.manifest.get("shards")
+        if not isinstance(entries, list):
+            raise ReaderError(
+                f"{manifest_path}: has no 'shards' list; rebuild it with `labelgen build --out {self.out}`"
+            )
+        wanted = None if scenes is None else list(dict.fromkeys([scenes] if isinstance(scenes, str) else scenes))
         self._shards: list[_Shard] = []
         self._by_scene: dict[str, int] = {}
-        for entry in self.manifest.get("shards", []):
-            shard = self._open_shard(entry, verify)
+        for entry in entries:
+            if not isinstance(entry, dict):
+                raise ReaderError(f"{manifest_path}: a shard entry is not an object ({entry!r}); rebuild the manifest")
+            listed = [s for s in entry.get("scenes") or [] if isinstance(s, str)]
+            if wanted is not None and not set(listed) & set(wanted):
+                continue
+            shard = self._open_shard(entry, verdict_entries, verify)
             if shard.scene in self._by_scene:
                 raise ReaderError(
-                    f"{self.out / 'manifest.json'}: scene {shard.scene!r} appears in two shards "
+                    f"{manifest_path}: scene {shard.scene!r} appears in two shards "
                     f"({self._shards[self._by_scene[shard.scene]].rel}, {shard.rel}); rebuild the manifest"
                 )
             self._by_scene[shard.scene] = len(self._shards)
             self._shards.append(shard)
+        if wanted is not None:
+            unknown = [s for s in wanted if s not in self._by_scene]
+            if unknown:
+                known = [s for e in entries if isinstance(e, dict) for s in e.get("scenes") or []]
+                raise ReaderError(
+                    f"{self.out}: no scene {', '.join(map(repr, unknown))} in the build ({len(known)} scenes, e.g. "
+                    f"{', '.join(map(str, known[:3]))})"
+                )
         self._files: dict[int, pq.ParquetFile] = {}
         self._blob_cache: OrderedDict[tuple[int, int, str], pa.Array] = OrderedDict()
+        self._verdicts: dict[int, _Verdicts] = {}
         self._scene_tables: dict[str, pa.Table] = {}
         self._frame_poses: dict[str, dict[int, np.ndarray]] = {}
 
     # -- opening and checking ---------------------------------------------------------------
-    def _open_shard(self, entry: dict[str, Any], verify: bool) -> _Shard:
-        rel = entry.get("path")
-        if not isinstance(rel, str):
-            raise ReaderError(f"{self.out / 'manifest.json'}: a shard entry has no 'path'; rebuild the manifest")
-        path = self.out / rel
+    def _verdict_entries(self) -> dict[str, dict[str, Any]]:
+        """The manifest's verdict-table entries by scene."""
+        manifest_path = self.out / MANIFEST_NAME
+        by_scene: dict[str, dict[str, Any]] = {}
+        for entry in self.manifest.get("verdicts") or []:
+            scene = entry.get("scene") if isinstance(entry, dict) else None
+            if not isinstance(scene, str) or not isinstance(entry.get("path"), str):
+                raise ReaderError(
+                    f"{manifest_path}: a verdict entry has no 'scene' or 'path' ({entry!r}); rebuild the manifest"
+                )
+            if scene in by_scene:
+                raise ReaderError(
+                    f"{manifest_path}: scene {scene!r} has two verdict tables ({by_scene[scene]['path']}, "
+                    f"{entry['path']}); rebuild the manifest"
+                )
+            by_scene[scene] = entry
+        return by_scene
+
+    def _check_file(self, path: Path, entry: dict[str, Any], what: str, verify: bool) -> None:
         if not path.is_file():
             raise ReaderError(
-                f"{path}: listed in {self.out / 'manifest.json'} but missing; re-run `labelgen build` on this "
+                f"{path}: listed in {self.out / MANIFEST_NAME} but missing; re-run `labelgen build` on this "
                 f"folder (it resumes and rewrites the manifest)"
             )
         size = path.stat().st_size
         if entry.get("bytes") is not None and int(entry["bytes"]) != size:
             raise ReaderError(
-                f"{path}: {size} bytes but the manifest records {entry['bytes']}; the shard changed after the "
+                f"{path}: {size} bytes but the manifest records {entry['bytes']}; the {what} changed after the "
                 f"manifest was written (re-run `labelgen build` to rewrite it)"
             )
         if verify and entry.get("sha256") and file_sha256(path) != entry["sha256"]:
-            raise ReaderError(f"{path}: sha256 differs from the manifest; the shard is corrupt, rebuild its scene")
+            raise ReaderError(f"{path}: sha256 differs from the manifest; the {what} is corrupt, rebuild its scene")
+
+    def _open_shard(self, entry: dict[str, Any], verdicts: dict[str, dict[str, Any]], verify: bool) -> _Shard:
+        manifest_path = self.out / MANIFEST_NAME
+        rel = entry.get("path")
+        if not isinstance(rel, str):
+            raise ReaderError(f"{manifest_path}: a shard entry has no 'path'; rebuild the manifest")
+        path = self.out / rel
+        self._check_file(path, entry, "shard", verify)
         try:
             pf = pq.ParquetFile(path)
         except (OSError, pa.ArrowException) as exc:
             raise ReaderError(f"{path}: not a readable Parquet file ({exc}); rebuild its scene") from None
-        import json
-
-        raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
-        if raw is None:
-            raise ReaderError(f"{path}: no 'labelgen' key in the Parquet metadata; not a labelgen shard")
+        meta = _labelgen_meta(pf, path)
         try:
-            meta = json.loads(raw)
-        except ValueError:
-            raise ReaderError(f"{path}: the 'labelgen' Parquet metadata is not JSON; not a labelgen shard") from None
-        version = meta.get("schema_version")
-        if version not in SUPPORTED_SCHEMA_VERSIONS:
-            raise SchemaVersionError(
-                f"{path}: shard schema_version {version!r}, but this labelgen reads {_versions()}; install the "
-                f"labelgen version that wrote it or rebuild the labels with this one"
-            )
+            check_schema(meta, path)
+        except FolderSchemaError as exc:
+            raise SchemaVersionError(str(exc)) from None
         names = pf.schema_arrow.names
-        missing = [c for c in _REQUIRED if c not in names]
+        missing = [c for c in REQUIRED_COLUMNS if c not in names]
         if missing:
-            raise ReaderError(f"{path}: missing columns {missing}; not a labelgen shard of schema {version}")
+            raise ReaderError(
+                f"{path}: missing columns {missing}; not a labelgen shard of schema {meta.get('schema_version')}"
+            )
         blobs = tuple(c for c in BLOB_COLUMNS if c in names)
         md = pf.metadata
-        offsets, acc = [], 0
+        offsets, sizes, acc = [], [], 0
         for g in range(md.num_row_groups):
             offsets.append(acc)
-            acc += md.row_group(g).num_rows
-        scenes = entry.get("scenes") or [meta.get("scene")]
+            n = md.row_group(g).num_rows
+            sizes.append(n)
+            acc += n
+        listed = entry.get("scenes") or [meta.get("scene")]
+        scene = str(meta.get("scene", listed[0]))
+        ventry = verdicts.get(scene)
+        if ventry is None:
+            raise ReaderError(
+                f"{manifest_path}: no verdict table listed for scene {scene!r} ({rel}); re-judge with "
+                f"`labelgen build --out {self.out} --refilter` (it rewrites the manifest)"
+            )
+        vpath = self.out / ventry["path"]
+        self._check_file(vpath, ventry, "verdict table", verify)
         return _Shard(
             path=path,
             rel=rel,
             meta=meta,
-            scene=str(meta.get("scene", scenes[0])),
+            scene=scene,
             names=names,
             blob_columns=blobs,
             meta_columns=[c for c in names if c not in blobs],
             group_offsets=offsets,
+            group_rows=sizes,
+            rows=acc,
+            verdict_path=vpath,
+            verdict_rel=ventry["path"],
         )
 
     def __getstate__(self) -> dict[str, Any]:
@@ -311,9 +411,74 @@ class LabelSet:
             pf = self._files[shard] = pq.ParquetFile(self._shards[shard].path)
         return pf
 
+    def _scene_verdicts(self, sid: int, keys: pa.Table | None = None) -> _Verdicts:
+        """The scene's verdicts aligned with its shard rows: read once (a few kB), then cached.
+
+        ``keys``: the shard's key columns for every row, when the caller has them already."""
+        cached = self._verdicts.get(sid)
+        if cached is not None:
+            return cached
+        shard = self._shards[sid]
+        vpath = shard.verdict_path
+        fix = f"re-judge with `labelgen build --out {self.out} --refilter`"
+        try:
+            vf = pq.ParquetFile(vpath)
+        except (OSError, pa.ArrowException) as exc:
+            raise ReaderError(f"{vpath}: not a readable Parquet file ({exc}); {fix}") from None
+        meta = _labelgen_meta(vf, vpath)
+        try:
+            check_schema(meta, vpath)
+        except FolderSchemaError as exc:
+            raise SchemaVersionError(str(exc)) from None
+        if meta.get("kind", "verdicts") != "verdicts" or meta.get("scene", shard.scene) != shard.scene:
+            raise ReaderError(
+                f"{vpath}: not the verdict table of scene {shard.scene!r} (metadata kind {meta.get('kind')!r}, "
+                f"scene {meta.get('scene')!r}); {fix}"
+            )
+        missing = [c for c in (*KEY, *VERDICT_FIELDS) if c not in vf.schema_arrow.names]
+        if missing:
+            raise ReaderError(f"{vpath}: missing columns {missing}; not a labelgen verdict table; {fix}")
+        vt = vf.read(columns=[*KEY, *VERDICT_FIELDS])
+        self.stats.verdict_tables_read += 1
+        vmd = vf.metadata
+        vnames = vf.schema_arrow.names
+        for g in range(vmd.num_row_groups):
+            self.stats.parquet_bytes += _chunk_bytes(vmd, vnames, g, [*KEY, *VERDICT_FIELDS])
+        if keys is None:
+            pf = self._file(sid)
+            keys = pf.read(columns=list(KEY))
+            for g in range(pf.metadata.num_row_groups):
+                self.stats.parquet_bytes += _chunk_bytes(pf.metadata, shard.names, g, KEY)
+        columns = {k: vt.column(k).to_pylist() for k in VERDICT_FIELDS}
+        if vt.num_rows == keys.num_rows and all(keys.column(k).equals(vt.column(k)) for k in KEY):
+            aligned = columns  # the usual case: written in shard row order
+        else:
+            vkeys = list(zip(*(vt.column(k).to_pylist() for k in KEY)))
+            index = {key: i for i, key in enumerate(vkeys)}
+            if len(index) != len(vkeys):
+                raise ReaderError(f"{vpath}: the verdict table has duplicate keys; {fix}")
+            skeys = list(zip(*(keys.column(k).to_pylist() for k in KEY)))
+            take = []
+            for key in skeys:
+                i = index.get(key)
+                if i is None:
+                    raise ReaderError(
+                        f"{vpath}: no verdict for scene {key[0]} frame {key[1]} camera {key[2]} of {shard.rel}; "
+                        f"the verdict table is stale, {fix}"
+                    )
+                take.append(i)
+            if len(set(take)) != len(vkeys):
+                raise ReaderError(
+                    f"{vpath}: {len(vkeys)} verdicts for {len(skeys)} rows of {shard.rel} (verdicts of rows the "
+                    f"shard does not hold); the verdict table is stale, {fix}"
+                )
+            aligned = {k: [v[i] for i in take] for k, v in columns.items()}
+        verdicts = self._verdicts[sid] = _Verdicts(aligned)
+        return verdicts
+
     # -- listing ------------------------------------------------------------------------------
     def scenes(self) -> list[str]:
-        """Scene ids of the build, in manifest order."""
+        """Scene ids of the build (or of ``scenes=``), in manifest order."""
         return [s.scene for s in self._shards]
 
     def shard_meta(self, scene: str) -> dict[str, Any]:
@@ -330,7 +495,7 @@ class LabelSet:
             ) from None
 
     def __len__(self) -> int:
-        return int(sum(int(e.get("rows", 0)) for e in self.manifest.get("shards", [])))
+        return int(sum(s.rows for s in self._shards))
 
     # -- selection --------------------------------------------------------------------------
     def rows(self, scene: str | Iterable[str] | None = None, **filters: Any) -> Iterator[Row]:
@@ -339,7 +504,7 @@ class LabelSet:
         Predicates: ``accepted_only=True`` (accepted rows only), ``cameras=[...]`` (or ``camera=``),
         and ``column=value`` for any scalar column (``dataset``, ``split``, ``frame_index``,
         ``accepted``...): a list/tuple/set means "one of", ``None`` means null. Row groups whose
-        statistics exclude a predicate are skipped without reading them.
+        statistics (or the scene's verdicts) exclude a predicate are skipped without reading them.
         """
         preds = self._predicates(filters)
         if scene is None:
@@ -354,11 +519,12 @@ class LabelSet:
         preds: list[tuple[str, set[Any] | None]] = []
         if filters.pop("accepted_only", False):
             preds.append(("accepted", {True}))
+        filterable = self._filterable()
         for key, value in filters.items():
             column = _FILTER_ALIASES.get(key, key)
-            if column in BLOB_COLUMNS or column not in self._filterable():
+            if column in BLOB_COLUMNS or column not in filterable:
                 raise ReaderError(
-                    f"rows(): cannot filter on {key!r}; filterable columns: {', '.join(sorted(self._filterable()))} "
+                    f"rows(): cannot filter on {key!r}; filterable columns: {', '.join(sorted(filterable))} "
                     f"(plus accepted_only=True and cameras=[...])"
                 )
             if value is None:
@@ -371,28 +537,42 @@ class LabelSet:
 
     def _filterable(self) -> set[str]:
         if not self._shards:
-            return set()
+            return set(_VERDICT_FILTERABLE)
         pf = self._file(0)
-        return {f.name for f in pf.schema_arrow if not pa.types.is_nested(f.type) and f.name not in BLOB_COLUMNS}
+        labels = {f.name for f in pf.schema_arrow if not pa.types.is_nested(f.type) and f.name not in BLOB_COLUMNS}
+        return labels | _VERDICT_FILTERABLE
 
     def _shard_rows(self, sid: int, preds: list[tuple[str, set[Any] | None]]) -> Iterator[Row]:
         shard = self._shards[sid]
         pf = self._file(sid)
         md = pf.metadata
-        groups = [g for g in range(md.num_row_groups) if _group_may_match(md, shard.names, g, preds)]
+        label_preds = [p for p in preds if p[0] not in VERDICT_FIELDS]
+        verdict_preds = [p for p in preds if p[0] in VERDICT_FIELDS]
+        groups = [g for g in range(md.num_row_groups) if _group_may_match(md, shard.names, g, label_preds)]
+        verdicts: _Verdicts | None = None
+        verdict_mask = None
+        if verdict_preds and groups:
+            verdicts = self._scene_verdicts(sid)
+            verdict_mask = _row_mask(verdicts.table(), verdict_preds)
+            groups = [g for g in groups if verdict_mask[_group_slice(shard, g)].any()]
         self.stats.row_groups_pruned += md.num_row_groups - len(groups)
         for g in groups:
             table = pf.read_row_group(g, columns=shard.meta_columns)
             self.stats.row_groups_read += 1
             self.stats.parquet_bytes += _chunk_bytes(md, shard.names, g, shard.meta_columns)
-            mask = _row_mask(table, preds)
-            if mask is not None:
-                positions = np.flatnonzero(mask)
-            else:
-                positions = np.arange(table.num_rows)
+            mask = _row_mask(table, label_preds)
+            if verdict_mask is not None:
+                vm = verdict_mask[_group_slice(shard, g)]
+                mask = vm if mask is None else mask & vm
+            positions = np.flatnonzero(mask) if mask is not None else np.arange(table.num_rows)
             if len(positions) == 0:
                 continue
+            if verdicts is None:
+                verdicts = self._scene_verdicts(sid)
             columns = {name: table.column(name).to_pylist() for name in table.column_names}
+            off = shard.group_offsets[g]
+            for name in VERDICT_FIELDS:
+                columns[name] = verdicts.columns[name][off : off + table.num_rows]
             for pos in positions.tolist():
                 yield Row({name: columns[name][pos] for name in columns}, self, sid, g, pos)
 
@@ -488,7 +668,8 @@ class LabelSet:
 
     # -- geometry -----------------------------------------------------------------------------
     def scene_table(self, scene: str) -> pa.Table:
-        """All non-blob columns of a scene's shard as an Arrow table (cached; reads no blobs)."""
+        """All non-blob columns of a scene's shard, plus its current verdict columns, as an Arrow
+        table in shard row order (cached; reads no blobs)."""
         table = self._scene_tables.get(scene)
         if table is None:
             sid = self._shard_of(scene)
@@ -499,6 +680,9 @@ class LabelSet:
             for g in range(md.num_row_groups):
                 self.stats.parquet_bytes += _chunk_bytes(md, shard.names, g, shard.meta_columns)
             self.stats.row_groups_read += md.num_row_groups
+            verdicts = self._scene_verdicts(sid, keys=table.select(list(KEY)))
+            for name, column in zip(VERDICT_FIELDS, verdicts.table().columns):
+                table = table.append_column(name, column)
             self._scene_tables[scene] = table
         return table
 
@@ -575,8 +759,24 @@ class LabelSet:
         return pts
 
 
-def _versions() -> str:
-    return ", ".join(str(v) for v in SUPPORTED_SCHEMA_VERSIONS)
+def _labelgen_meta(pf: pq.ParquetFile, path: Path) -> dict[str, Any]:
+    import json
+
+    raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
+    if raw is None:
+        raise ReaderError(f"{path}: no 'labelgen' key in the Parquet metadata; not a labelgen file")
+    try:
+        meta = json.loads(raw)
+    except ValueError:
+        raise ReaderError(f"{path}: the 'labelgen' Parquet metadata is not JSON; not a labelgen file") from None
+    if not isinstance(meta, dict):
+        raise ReaderError(f"{path}: the 'labelgen' Parquet metadata is not a JSON object; not a labelgen file")
+    return meta
+
+
+def _group_slice(shard: _Shard, group: int) -> slice:
+    off = shard.group_offsets[group]
+    return slice(off, off + shard.group_rows[group])
 
 
 def _chunk_bytes(md: pq.FileMetaData, names: list[str], group: int, columns: Iterable[str]) -> int:

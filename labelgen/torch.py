@@ -26,6 +26,10 @@ scene          str                            scene id
 cameras        list[str]                      the N camera names, in view order
 =============  ====================  =======  ===================================================
 
+Clips read through :class:`labelgen.reader.LabelSet`: the label columns come from the scene's label
+shard and ``accepted`` (hence ``dense`` and ``accepted_only``) from its current verdict table, so a
+re-judged build (``labelgen build --refilter``) gives other clips without a shard being rewritten.
+
 Frame poses and the reference frame are those of :class:`labelgen.reader.LabelSet` (the keyframe /
 LiDAR ego pose, column ``frame_T_world_ego``, with the documented fallback). Points of camera c in
 frame t go through that camera's own ``T_world_ego`` at its timestamp, not the keyframe pose.
@@ -145,7 +149,7 @@ class Clips(Dataset):
         accepted_only: keep only clips whose images all carry an accepted dense label.
         size: ``(H, W)`` to resize every view to, or None.
         cameras: explicit camera names (N of them), instead of the first N in shard order.
-        scenes: only these scene ids.
+        scenes: only these scene ids (the other scenes' files are not opened).
         image_root: where the dataset images live, overriding the recorded root.
     """
 
@@ -167,7 +171,7 @@ class Clips(Dataset):
             raise ValueError(f"Clips: {len(cameras)} cameras given for views={views}")
         if size is not None and (len(size) != 2 or min(size) < 1):
             raise ValueError(f"Clips: size must be (height, width) in pixels, got {size!r}")
-        self.labels = LabelSet(out, image_root=image_root)
+        self.labels = LabelSet(out, image_root=image_root, scenes=scenes)
         self.frames, self.views, self.stride = int(frames), int(views), int(stride)
         self.accepted_only = bool(accepted_only)
         self.size = None if size is None else (int(size[0]), int(size[1]))
