@@ -14,12 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labelgen.adapters import DatasetError, get_adapter
+from labelgen.adapters import DatasetError, get_adapter, has_option, make_options, open_adapter
 from labelgen.adapters.nuscenes import NuScenesAdapter
 from labelgen.geometry import project_world_points
 
 REAL = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real" / "nuscenes").resolve()
 DEVKIT_CAMS = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]
+
+
+def _adapter(root: Path, **options) -> NuScenesAdapter:
+    return open_adapter("nuscenes", root, options=options)
 
 
 def _real_root() -> Path:
@@ -291,7 +295,7 @@ def test_keyframe_points_are_world_frame_without_close_point_removal(fixture_roo
 
 def test_two_previous_sweeps_are_ego_motion_compensated_through_the_world(fixture_root) -> None:
     root, info = fixture_root
-    adapter = NuScenesAdapter(root, sweeps=2)
+    adapter = _adapter(root, sweeps=2)
     frame = list(adapter.frames("scene-0001"))[2]
     pts = frame.load_points()
     t_key = T0 + 2 * KEY_DT
@@ -315,7 +319,7 @@ def test_two_previous_sweeps_are_ego_motion_compensated_through_the_world(fixtur
 
 def test_sweep_aggregation_stops_at_the_start_of_the_chain(fixture_root) -> None:
     root, info = fixture_root
-    pts, lag = NuScenesAdapter(root, sweeps=10).lidar_points("lidar_key1")
+    pts, lag = _adapter(root, sweeps=10).lidar_points("lidar_key1")
     # key1 <- sweep1 <- sweep0 <- key0, then prev is empty
     n_prev = 3 * (len(info["points"]["lidar_key0"]) - 2)
     assert len(pts) == len(info["points"]["lidar_key1"]) + n_prev
@@ -324,8 +328,91 @@ def test_sweep_aggregation_stops_at_the_start_of_the_chain(fixture_root) -> None
 
 def test_remove_close_zero_keeps_every_point(fixture_root) -> None:
     root, info = fixture_root
-    pts, _ = NuScenesAdapter(root, sweeps=2, remove_close_m=0.0).lidar_points("lidar_key1")
+    pts, _ = _adapter(root, sweeps=2, remove_close_m=0.0).lidar_points("lidar_key1")
     assert len(pts) == 3 * len(info["points"]["lidar_key1"])
+
+
+def test_frame_pose_is_the_ego_pose_of_the_keyframe_lidar(fixture_root) -> None:
+    root, _ = fixture_root
+    for i, frame in enumerate(NuScenesAdapter(root).frames("scene-0001")):
+        T = frame.T_world_ego
+        assert T.shape == (4, 4) and T.dtype == np.float64 and np.all(np.isfinite(T))
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0) and T[3].tolist() == [0, 0, 0, 1]
+        tr, yaw = _ego(T0 + i * KEY_DT)  # the LiDAR keyframe's timestamp, not a camera's
+        np.testing.assert_allclose(T[:3, 3], tr, atol=1e-12)
+        assert math.isclose(math.atan2(T[1, 0], T[0, 0]), yaw, abs_tol=1e-12)
+        assert all(np.abs(c.T_world_ego - T).max() > 1e-3 for c in frame.cameras)
+        assert frame.warnings == []
+
+
+def test_broken_keyframe_ego_pose_leaves_no_frame_pose_and_a_warning(fixture_root) -> None:
+    root, _ = fixture_root
+    path = root / "v1.0-mini" / "sample_data.json"
+    records = json.loads(path.read_text())
+    for rec in records:
+        if rec["token"] == "lidar_key1":
+            rec["ego_pose_token"] = "no-such-pose"
+    path.write_text(json.dumps(records))
+    f0, f1, _ = NuScenesAdapter(root).frames("scene-0001")
+    assert f0.T_world_ego is not None
+    assert f1.T_world_ego is None
+    assert f1.warnings == ["LIDAR_TOP sample_data lidar_key1: ego_pose record missing or malformed"]
+    with pytest.raises(DatasetError, match="no-such-pose"):
+        f1.load_points()
+
+
+# --------------------------------------------------------------------------------------------
+# Options and data identity
+
+
+def test_unknown_option_is_refused_listing_the_known_ones(fixture_root) -> None:
+    root, _ = fixture_root
+    with pytest.raises(DatasetError, match=r"nuscenes has no option 'stride'; known options: sweeps \(int >= 0"):
+        open_adapter("nuscenes", root, options={"stride": 5})
+    assert has_option("nuscenes", "sweeps") and has_option(NuScenesAdapter, "remove_close_m")
+
+
+@pytest.mark.parametrize(
+    "key, value, expect",
+    [
+        ("sweeps", "abc", "nuscenes option sweeps='abc': expected an integer"),
+        ("sweeps", -1, "nuscenes option sweeps=-1: expected an integer >= 0"),
+        ("sweeps", 1.5, "nuscenes option sweeps=1.5: expected an integer"),
+        ("remove_close_m", "near", "nuscenes option remove_close_m='near': expected a number >= 0"),
+        ("remove_close_m", -0.5, "nuscenes option remove_close_m=-0.5: expected a number >= 0"),
+    ],
+)
+def test_bad_option_value_is_a_one_line_dataset_error(fixture_root, key, value, expect) -> None:
+    root, _ = fixture_root
+    with pytest.raises(DatasetError) as info:
+        open_adapter("nuscenes", root, options={key: value})
+    assert str(info.value).startswith(expect) and "\n" not in str(info.value)
+
+
+def test_options_from_cli_strings_and_effective_options(fixture_root) -> None:
+    root, _ = fixture_root
+    assert make_options("nuscenes", {"sweeps": "3", "remove_close_m": "0.5"}) == NuScenesAdapter.Options(3, 0.5)
+    adapter = _adapter(root, sweeps="2")
+    assert adapter.sweeps == 2 and adapter.effective_options() == {"sweeps": 2, "remove_close_m": 1.0}
+    assert NuScenesAdapter(root).effective_options() == {"sweeps": 0, "remove_close_m": 1.0}
+    with pytest.raises(TypeError, match="open_adapter"):
+        NuScenesAdapter(root, options={"sweeps": 2})
+
+
+def test_data_identity_survives_moving_the_root_and_changes_with_a_table(tmp_path: Path) -> None:
+    _write_fixture(tmp_path / "a")
+    before = NuScenesAdapter(tmp_path / "a").data_identity()
+    assert before["dataset"] == "nuscenes" and before["files"] == 7 and len(before["sha256"]) == 64
+    (tmp_path / "a").rename(tmp_path / "b")
+    assert NuScenesAdapter(tmp_path / "b").data_identity() == before
+    # sensor blobs are not part of it; tables are
+    blob = next((tmp_path / "b" / "samples" / "CAM_FRONT").glob("*.jpg"))
+    blob.write_bytes(b"\xff\xd8\xff other")
+    assert NuScenesAdapter(tmp_path / "b").data_identity() == before
+    ego = tmp_path / "b" / "v1.0-mini" / "ego_pose.json"
+    ego.write_text(ego.read_text().replace('"translation": [100.0', '"translation": [100.5', 1))
+    assert NuScenesAdapter(tmp_path / "b").data_identity()["sha256"] != before["sha256"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -431,6 +518,20 @@ def test_real_keyframe_has_six_1600x900_cameras_in_devkit_order() -> None:
     assert all(c.read_bytes()[:3] == b"\xff\xd8\xff" for c in cams)
     pts = frames[0].load_points()
     assert pts.shape == (34688, 3)  # 693760 bytes / 20
+    # the frame pose is the ego_pose record of the keyframe LIDAR_TOP sample_data, read by hand
+    tables = {t: json.loads((REAL / "v1.0-mini" / f"{t}.json").read_text()) for t in ("sample_data", "ego_pose")}
+    sd = next(r for r in tables["sample_data"] if r["token"] == frames[0].meta["lidar_token"])
+    ep = next(r for r in tables["ego_pose"] if r["token"] == sd["ego_pose_token"])
+    w, x, y, z = ep["rotation"]
+    R = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    np.testing.assert_allclose(frames[0].T_world_ego[:3, :3], R, atol=1e-12)
+    np.testing.assert_allclose(frames[0].T_world_ego[:3, 3], ep["translation"], atol=1e-12)
 
 
 def _devkit_projection(monkeypatch, nusc, sample: dict, channel: str, as_float64: bool):
