@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from conftest import build_with_tiny_model  # noqa: E402
 from waymo_fixture import WALL_M, write_waymo_fixture  # noqa: E402
 
-from labelgen.adapters import DatasetError, get_adapter  # noqa: E402
+from labelgen.adapters import DatasetError, get_adapter, has_option, make_options, open_adapter  # noqa: E402
 from labelgen.adapters import waymo as waymo_mod  # noqa: E402
 from labelgen.adapters.waymo import (  # noqa: E402
     T_WAYMOCAM_OPENCV,
@@ -39,8 +39,8 @@ def fixture64(tmp_path_factory):
     return write_waymo_fixture(tmp_path_factory.mktemp("waymo64"), frames=10)
 
 
-def _adapter(root, **options):
-    return get_adapter("waymo")(root, **options)
+def _adapter(root, split=None, **options):
+    return open_adapter("waymo", root, split=split, options=options)
 
 
 def _frames(fx, **options):
@@ -332,7 +332,7 @@ def test_two_hz_sampling_takes_every_fifth_sorted_frame(tmp_path):
     assert len(_frames(fx, stride=1)) == 23
     (scene,) = _adapter(fx.root).scenes()
     assert (scene.num_frames, scene.num_images) == (5, 25)
-    with pytest.raises(DatasetError, match="stride"):
+    with pytest.raises(DatasetError, match="waymo option stride=0: expected a positive integer"):
         _adapter(fx.root, stride=0)
 
 
@@ -402,6 +402,67 @@ def test_frame_images_are_read_one_frame_at_a_time(tmp_path, monkeypatch):
     assert lidar_reads == []  # LiDAR is lazy too
     frames[0].load_points()
     assert all(c[2] is not None for c in calls if c[0] in ("lidar", "lidar_pose"))
+
+
+def test_frame_pose_is_the_frames_vehicle_pose(fixture64):
+    for frame in _frames(fixture64):
+        T = frame.T_world_ego
+        assert T.shape == (4, 4) and T.dtype == np.float64 and np.all(np.isfinite(T))
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0) and T[3].tolist() == [0, 0, 0, 1]
+        np.testing.assert_array_equal(T, fixture64.vehicle_poses[frame.timestamp_us])
+        np.testing.assert_array_equal(T, frame.meta["T_world_vehicle"])
+        assert frame.warnings == []
+
+
+def test_unknown_option_is_refused_and_sweeps_is_not_a_waymo_option(fixture64):
+    assert not has_option("waymo", "sweeps")
+    with pytest.raises(DatasetError, match=r"waymo has no option 'sweeps'; known options: stride .* rolling_shutter"):
+        _adapter(fixture64.root, sweeps=0)
+
+
+@pytest.mark.parametrize(
+    "key, value, expect",
+    [
+        ("returns", 3, "waymo option returns=3: expected a list of integers (JSON list or comma-separated) from 1, 2"),
+        ("returns", "1,x", "waymo option returns='1,x': expected a list of integers"),
+        ("lasers", ["TOP", "BOTTOM"], "waymo option lasers=['TOP', 'BOTTOM']: expected a list of names"),
+        ("cameras", "REAR", "waymo option cameras='REAR': expected a list of names"),
+        ("rolling_shutter", "maybe", "waymo option rolling_shutter='maybe': expected true or false"),
+    ],
+)
+def test_bad_option_value_is_a_one_line_dataset_error(fixture64, key, value, expect):
+    with pytest.raises(DatasetError) as info:
+        _adapter(fixture64.root, **{key: value})
+    assert str(info.value).startswith(expect) and "\n" not in str(info.value)
+
+
+def test_options_accept_cli_strings_and_json_values(fixture64):
+    opts = make_options("waymo", {"returns": "2,1", "lasers": "top", "cameras": ["front", "SIDE_LEFT"], "stride": "1"})
+    assert (opts.returns, opts.lasers, opts.cameras, opts.stride) == ((2, 1), ("TOP",), ("FRONT", "SIDE_LEFT"), 1)
+    assert make_options("waymo", {"rolling_shutter": "false", "returns": 1}).returns == (1,)
+    adapter = _adapter(fixture64.root, returns=[2, 1], cameras="FRONT")
+    assert adapter.returns == (1, 2)
+    assert adapter.effective_options() == {
+        "stride": 5,
+        "returns": [2, 1],
+        "lasers": None,
+        "cameras": ["FRONT"],
+        "rolling_shutter": True,
+    }
+    assert [c.name for c in next(adapter.frames(fixture64.segment)).cameras] == ["FRONT"]
+
+
+def test_data_identity_survives_moving_the_root_and_changes_with_a_component_file(tmp_path):
+    fx = write_waymo_fixture(tmp_path / "a" / "training", frames=5)
+    before = _adapter(tmp_path / "a", split="training").data_identity()
+    assert before["dataset"] == "waymo" and before["files"] == 6  # one file per component
+    (tmp_path / "a").rename(tmp_path / "b")
+    assert _adapter(tmp_path / "b", split="training").data_identity() == before
+    path = tmp_path / "b" / "training" / "vehicle_pose" / f"{fx.segment}.parquet"
+    table = pq.read_table(path)
+    pq.write_table(table.slice(0, table.num_rows - 1), path)  # a frame less
+    assert _adapter(tmp_path / "b", split="training").data_identity()["sha256"] != before["sha256"]
 
 
 def test_datasets_listing_describes_the_adapter():
