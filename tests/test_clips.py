@@ -1,8 +1,9 @@
 """labelgen.torch.Clips: DVGT clips from a demo build, checked against the synthetic truth.
 
 One synthetic world (1 scene x 3 keyframes) is built with the ``sim`` model through the CLI
-(images stay in the dataset root). Derived builds, written with the project's shard writer, give
-controlled cases: one rejected image (the sparse LiDAR fallback) and a second, shorter scene.
+(images stay in the dataset root). Derived builds, written with the project's scene writer
+(``labelgen.manifests.store.write_scene``: label shard, verdict table, record), give controlled
+cases: one rejected image (the sparse LiDAR fallback) and a second, shorter scene.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 import torch
 from click.testing import CliRunner
@@ -21,7 +21,8 @@ from click.testing import CliRunner
 from labelgen.cli import cli
 from labelgen.geometry import inv_T, project_points
 from labelgen.manifests.manifest import build_manifest, write_manifest
-from labelgen.manifests.shards import read_shard_info, shard_path, write_shard
+from labelgen.manifests.shards import read_shard_info, shard_path, verdict_path
+from labelgen.manifests.store import read_scene, write_scene
 from labelgen.reader import LabelSet, ReaderError
 from labelgen.torch import Clips, resize_sparse_depth, scale_intrinsics
 
@@ -48,15 +49,17 @@ def build(world: Path) -> Path:
 @pytest.fixture(scope="module")
 def derived(build: Path) -> Path:
     """The build with exactly one rejected image and a second scene of only 2 frames."""
-    src = build / "shards" / f"{SCENE}.parquet"
-    meta = read_shard_info(src).meta
-    rows = pq.read_table(src).to_pylist()
+    src = shard_path(build, SCENE)
+    label_meta, verdict_meta = read_shard_info(src).meta, read_shard_info(verdict_path(build, SCENE)).meta
+    rows = read_scene(build, src).to_pylist()  # label columns + the current verdicts
     for r in rows:
         r["accepted"] = r["depth"] is not None and (r["frame_index"], r["camera"]) != REJECTED
-    out = build.parent / "derived"
-    write_shard(shard_path(out, SCENE), rows, meta)
+        if not r["accepted"] and not r["reasons"]:
+            r["reasons"] = ["low_overlap"]
     short = [{**r, "scene": "synth-short"} for r in rows if r["frame_index"] < 2]
-    write_shard(shard_path(out, "synth-short"), short, {**meta, "scene": "synth-short"})
+    out = build.parent / "derived"
+    write_scene(out, SCENE, rows, label_meta, verdict_meta)
+    write_scene(out, "synth-short", short, label_meta, verdict_meta)
     write_manifest(out, build_manifest(out))
     return out
 

@@ -5,18 +5,20 @@ CLI: with the ``sim`` model and ``--embed-images`` (row groups of 6 rows = one f
 predicate pushdown is observable), and with an exact affine model (truth depth under a known
 affine, no noise) so that the labels equal the truth up to the PNG-16 quantum and the round trip
 ``point_map -> true surface point`` tests the reader's geometry, not the sim model's noise.
-Derived builds (a shard with an unknown schema version) are written with the project's own
-shard writer.
+Derived builds (re-judged verdicts, a shard with an unknown schema version, a folder of the
+previous schema) are written with the project's own writers (``labelgen.manifests.store``).
 """
 
 from __future__ import annotations
 
 import json
 import pickle
+import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
@@ -24,11 +26,46 @@ from click.testing import CliRunner
 from labelgen.cli import cli
 from labelgen.depth.base import DepthOutput
 from labelgen.geometry import inv_T, project_points, unproject_depth
+from labelgen.manifests import store
 from labelgen.manifests.manifest import build_manifest, write_manifest
-from labelgen.manifests.shards import read_shard_info, shard_path, write_shard
+from labelgen.manifests.schema import COLUMNS, KEY, VERDICT_FIELDS
+from labelgen.manifests.shards import META_KEY, file_sha256, read_shard_info, shard_path, verdict_path
 from labelgen.reader import LabelSet, ReaderError, SchemaVersionError, row_K, row_T
 
 SCENE = "synth-0000"
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _rejudge(out: Path, scene: str, change) -> None:
+    """Rewrite a scene's verdict table with ``change(row)`` applied to each verdict row (the shard
+    is not touched), update its record and the manifest: what ``labelgen build --refilter`` does."""
+    vpath = verdict_path(out, scene)
+    rows = pq.read_table(vpath).to_pylist()
+    for row in rows:
+        change(row)
+    shard = pq.read_table(shard_path(out, scene), columns=[*KEY, "error"]).to_pylist()
+    error = {tuple(r[k] for k in KEY): r["error"] is not None for r in shard}
+    errors = [error[tuple(r[k] for k in KEY)] for r in rows]
+    rec = store.read_record(out, scene)
+    rec["verdicts"] = store.write_scene_verdicts(out, scene, rows, errors, read_shard_info(vpath).meta)
+    store.write_record(out, rec)
+    write_manifest(out, build_manifest(out))
+
+
+def _replace_shard(out: Path, scene: str, table: pa.Table) -> Path:
+    """Overwrite a scene's shard with ``table`` (as another writer would) and record it."""
+    path = shard_path(out, scene)
+    pq.write_table(table, path)
+    rec = store.read_record(out, scene)
+    st = path.stat()
+    rec["shard"] = {**rec["shard"], "bytes": st.st_size, "sha256": file_sha256(path), "mtime_ns": st.st_mtime_ns}
+    store.write_record(out, rec)
+    write_manifest(out, build_manifest(out))
+    return path
 
 
 class ExactAffineModel:
@@ -96,7 +133,7 @@ def test_rows_list_every_image_without_reading_blobs(sim_build):
     rows = list(labels.rows())
     assert len(rows) == 18 == len(labels)
     assert [r["frame_index"] for r in rows[:7]] == [0] * 6 + [1]
-    assert {"depth", "lidar_depth", "image", "K", "accepted"} <= set(rows[0])
+    assert set(rows[0]) == set(COLUMNS)  # label columns (shard) + verdict columns (verdict table)
     assert labels.stats.blob_chunks_read == 0 and all(r.loaded_blobs() == [] for r in rows)
     depth = labels.decode_depth(rows[0])
     assert depth.dtype == np.float32 and depth.shape == (rows[0]["height"], rows[0]["width"])
@@ -130,20 +167,59 @@ def test_predicates_prune_row_groups_by_statistics(sim_build):
         list(labels.rows("nope"))
 
 
-def test_accepted_only_skips_row_groups_without_accepted_rows(sim_build, tmp_path):
-    # Mark every image of frame 1 rejected: its row group's `accepted` max is False.
-    src = sim_build / "shards" / f"{SCENE}.parquet"
-    rows = pq.read_table(src).to_pylist()
-    for r in rows:
-        if r["frame_index"] == 1:
-            r["accepted"] = False
-    out = tmp_path / "labels"
-    write_shard(shard_path(out, SCENE), rows, read_shard_info(src).meta, row_group_rows=6)
-    write_manifest(out, build_manifest(out))
-    labels = LabelSet(out)
+def test_rows_carry_the_verdicts_of_the_verdict_table(sim_build):
+    labels = LabelSet(sim_build)
+    verdicts = {
+        tuple(r[k] for k in KEY): r for r in pq.read_table(sim_build / "verdicts" / f"{SCENE}.parquet").to_pylist()
+    }
+    rows = list(labels.rows())
+    assert len(verdicts) == len(rows) and labels.stats.verdict_tables_read == 1  # read once per scene
+    for row in rows:
+        v = verdicts[tuple(row[k] for k in KEY)]
+        assert {k: row[k] for k in VERDICT_FIELDS} == {k: v[k] for k in VERDICT_FIELDS}
+    assert any(not r["accepted"] for r in rows) and any(r["accepted"] for r in rows)
+    rejected = list(labels.rows(accepted=False))
+    assert [r.index for r in rejected] == [r.index for r in rows if not r["accepted"]]
+    assert all(r["reasons"] for r in rejected if r["error"] is None)
+    assert labels.stats.verdict_tables_read == 1
+    table = labels.scene_table(SCENE)
+    assert table.column("accepted").to_pylist() == [r["accepted"] for r in rows]
+    assert table.column("reasons").to_pylist() == [r["reasons"] for r in rows]
+
+
+def test_rejudged_verdicts_change_the_selection_without_touching_the_shard(sim_build, tmp_path):
+    # Reject every image of frame 1 in the verdict table only: the reader prunes that row group.
+    out = _copy(sim_build, tmp_path / "labels")
+    shard_sha = file_sha256(shard_path(out, SCENE))
+    _rejudge(out, SCENE, lambda r: r.update(accepted=False) if r["frame_index"] == 1 else None)
+    assert file_sha256(shard_path(out, SCENE)) == shard_sha
+    labels = LabelSet(out, verify=True)
     got = list(labels.rows(accepted_only=True))
     assert {r["frame_index"] for r in got} == {0, 2}
     assert labels.stats.row_groups_pruned == 1 and labels.stats.row_groups_read == 2
+    assert all(not r["accepted"] for r in labels.rows(frame_index=1))
+
+
+def test_verdicts_in_another_row_order_are_joined_on_the_key(sim_build, tmp_path):
+    out = _copy(sim_build, tmp_path / "labels")
+    before = [(r.index, r["accepted"], r["reasons"]) for r in LabelSet(out).rows()]
+    vpath = verdict_path(out, SCENE)
+    rows = pq.read_table(vpath).to_pylist()[::-1]
+    store.write_verdicts(vpath, rows, read_shard_info(vpath).meta)
+    rec = store.read_record(out, SCENE)
+    st = vpath.stat()
+    rec["verdicts"] = {**rec["verdicts"], "bytes": st.st_size, "sha256": file_sha256(vpath), "mtime_ns": st.st_mtime_ns}
+    store.write_record(out, rec)
+    write_manifest(out, build_manifest(out))
+    labels = LabelSet(out)
+    assert [(r.index, r["accepted"], r["reasons"]) for r in labels.rows()] == before
+    # A verdict table that lacks a row of the shard is stale: the error names it and the fix.
+    store.write_verdicts(vpath, rows[1:], read_shard_info(vpath).meta)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["verdicts"][0]["bytes"] = vpath.stat().st_size
+    write_manifest(out, manifest)
+    with pytest.raises(ReaderError, match=r"no verdict for scene synth-0000 .*stale.*--refilter"):
+        list(LabelSet(out).rows())
 
 
 def test_point_map_of_accepted_pixels_lies_on_the_true_surface(world, exact_build):
@@ -258,13 +334,9 @@ def test_label_set_is_picklable_for_dataloader_workers(sim_build):
 def test_shards_without_a_later_nullable_column_read_it_as_null(sim_build, tmp_path):
     # A shard written before `frame_T_world_ego` existed: the reader falls back to the first
     # camera's pose of each frame for the reference frame.
-    src = sim_build / "shards" / f"{SCENE}.parquet"
-    out = tmp_path / "labels"
-    path = shard_path(out, SCENE)
-    path.parent.mkdir(parents=True)
-    table = pq.read_table(src)
-    pq.write_table(table.drop_columns(["frame_T_world_ego"]), path)
-    write_manifest(out, build_manifest(out))
+    out = _copy(sim_build, tmp_path / "labels")
+    table = pq.read_table(shard_path(out, SCENE))
+    _replace_shard(out, SCENE, table.drop_columns(["frame_T_world_ego"]))
     labels = LabelSet(out)
     row = next(labels.rows())
     assert row["frame_T_world_ego"] is None and "frame_T_world_ego" not in set(row)
@@ -272,23 +344,86 @@ def test_shards_without_a_later_nullable_column_read_it_as_null(sim_build, tmp_p
 
 
 def test_unknown_shard_schema_version_fails_naming_the_shard(sim_build, tmp_path):
-    src = sim_build / "shards" / f"{SCENE}.parquet"
-    out = tmp_path / "labels"
-    meta = {**read_shard_info(src).meta}
-    table = pq.read_table(src)
-    write_shard(shard_path(out, SCENE), table.to_pylist(), meta)
-    write_manifest(out, build_manifest(out))
-    # Rewrite the footer metadata with a future schema version (same rows).
+    out = _copy(sim_build, tmp_path / "labels")
     path = shard_path(out, SCENE)
+    table = pq.read_table(path)
     future = json.dumps({**read_shard_info(path).meta, "schema_version": 99}).encode()
-    pq.write_table(pq.read_table(path).replace_schema_metadata({b"labelgen": future}), path)
-    manifest = json.loads((out / "manifest.json").read_text())
-    manifest["shards"][0]["bytes"] = path.stat().st_size
-    write_manifest(out, manifest)
+    _replace_shard(out, SCENE, table.replace_schema_metadata({META_KEY: future}))
     with pytest.raises(SchemaVersionError) as exc:
         LabelSet(out)
     msg = str(exc.value)
-    assert str(path) in msg and "schema_version 99" in msg and "reads 1" in msg
+    assert str(path) in msg and "schema version 99" in msg and "upgrade labelgen" in msg and "\n" not in msg
+
+
+def _v1_folder(sim_build: Path, out: Path) -> Path:
+    """A folder as schema version 1 wrote it: verdict columns inside the shard, no verdicts/ or
+    records/, a manifest listing the shards."""
+    joined = store.read_scene(sim_build, shard_path(sim_build, SCENE))
+    meta = {k: v for k, v in read_shard_info(shard_path(sim_build, SCENE)).meta.items() if k != "kind"}
+    meta["schema_version"] = 1
+    path = out / "shards" / f"{SCENE}.parquet"
+    path.parent.mkdir(parents=True)
+    pq.write_table(joined.replace_schema_metadata({META_KEY: json.dumps(meta).encode()}), path)
+    rows = joined.num_rows
+    entry = {"path": f"shards/{SCENE}.parquet", "scenes": [SCENE], "rows": rows, "bytes": path.stat().st_size}
+    manifest = {"schema_version": 1, "totals": {"scenes": 1, "images": rows}, "shards": [{**entry, "sha256": ""}]}
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    return path
+
+
+def test_a_folder_of_schema_version_1_is_refused_naming_labelgen_upgrade(sim_build, tmp_path):
+    out = tmp_path / "v1"
+    path = _v1_folder(sim_build, out)
+    with pytest.raises(SchemaVersionError) as exc:
+        LabelSet(out)
+    msg = str(exc.value)
+    assert msg.startswith(str(out / "manifest.json")) and "schema version 1" in msg
+    assert f"`labelgen upgrade {out}`" in msg and "\n" not in msg
+    # A v2 manifest over a v1 shard: the shard itself is refused, with the same command.
+    manifest = json.loads((sim_build / "manifest.json").read_text())
+    manifest["shards"][0]["bytes"] = path.stat().st_size
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(SchemaVersionError) as exc:
+        LabelSet(out)
+    msg = str(exc.value)
+    assert msg.startswith(str(path)) and f"`labelgen upgrade {out}`" in msg and "\n" not in msg
+    with pytest.raises(store.FolderSchemaError, match="labelgen upgrade"):
+        store.read_scene(out, path)
+
+
+def test_verify_checks_the_sha256_of_shards_and_verdict_tables(sim_build, tmp_path):
+    for kind in ("shards", "verdicts"):
+        out = _copy(sim_build, tmp_path / kind)
+        path = out / kind / f"{SCENE}.parquet"
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 0x01  # same size: only the sha256 can tell
+        path.write_bytes(bytes(data))
+        LabelSet(out)  # sizes match: opening without verify= does not read the files
+        with pytest.raises(ReaderError, match=rf"{path}: sha256 differs from the manifest"):
+            LabelSet(out, verify=True)
+
+
+def test_missing_or_resized_verdict_table_is_a_clear_error(sim_build, tmp_path):
+    out = _copy(sim_build, tmp_path / "labels")
+    vpath = verdict_path(out, SCENE)
+    vpath.write_bytes(vpath.read_bytes() + b"\0")
+    with pytest.raises(ReaderError, match=r"verdicts/synth-0000.parquet: \d+ bytes but the manifest records"):
+        LabelSet(out)
+    vpath.unlink()
+    with pytest.raises(ReaderError, match=r"verdicts/synth-0000.parquet: listed in .* but missing"):
+        LabelSet(out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["verdicts"] = []
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ReaderError, match="no verdict table listed for scene 'synth-0000'.*--refilter"):
+        LabelSet(out)
+
+
+def test_scenes_argument_opens_only_those_scenes(sim_build, tmp_path):
+    labels = LabelSet(sim_build, scenes=[SCENE])
+    assert labels.scenes() == [SCENE] and len(labels) == 18
+    with pytest.raises(ReaderError, match="no scene 'nope'"):
+        LabelSet(sim_build, scenes=["nope"])
 
 
 def test_manifest_problems_are_clear_errors(sim_build, tmp_path):
@@ -296,7 +431,7 @@ def test_manifest_problems_are_clear_errors(sim_build, tmp_path):
         LabelSet(tmp_path)
     manifest = json.loads((sim_build / "manifest.json").read_text())
     (tmp_path / "manifest.json").write_text(json.dumps({**manifest, "schema_version": 7}))
-    with pytest.raises(SchemaVersionError, match="manifest.json: schema_version 7"):
+    with pytest.raises(SchemaVersionError, match="manifest.json: schema version 7 .* upgrade labelgen"):
         LabelSet(tmp_path)
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ReaderError, match="listed in .* but missing"):
