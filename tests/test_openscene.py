@@ -20,11 +20,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from openscene_fixture import DEFAULT_PCD_FIELDS, write_openscene_fixture, write_pcd  # noqa: E402
 
-from labelgen.adapters import DatasetError, get_adapter  # noqa: E402
+from labelgen.adapters import DatasetError, get_adapter, has_option, open_adapter  # noqa: E402
 from labelgen.adapters.openscene import CAMERA_ORDER, OpenSceneAdapter, image_size  # noqa: E402
+from labelgen.adapters.pcd import PcdError, read_pcd, read_pcd_header  # noqa: E402
+from labelgen.adapters.safe_pickle import UnsafePickleError, safe_load, safe_loads  # noqa: E402
 from labelgen.geometry import project_world_points  # noqa: E402
-from labelgen.pcd import PcdError, read_pcd, read_pcd_header  # noqa: E402
-from labelgen.safe_pickle import UnsafePickleError, safe_load, safe_loads  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -270,7 +270,8 @@ def test_navsim_layout_navsim_logs_is_accepted(tmp_path):
 
 
 def test_camera_subset_option_accepts_cli_string(fx):
-    ad = OpenSceneAdapter(fx.root, cameras="CAM_B0,CAM_F0", cache_logs="1")
+    ad = open_adapter("openscene", fx.root, options={"cameras": "CAM_B0,CAM_F0", "cache_logs": "1"})
+    assert ad.effective_options() == {"cameras": ["CAM_B0", "CAM_F0"], "cache_logs": 1}
     assert ad.scenes()[0].num_images == 2 * 2
     assert [c.name for c in all_frames(ad)[0].cameras] == ["CAM_F0", "CAM_B0"]
 
@@ -287,7 +288,7 @@ def test_missing_lidar_path_raises_naming_the_frame_token(tmp_path):
 def test_non_identity_lidar2ego_is_reported_and_not_applied(tmp_path):
     fx = write_openscene_fixture(tmp_path / "os", frames=2, lidar2ego_translation=(0.0, 0.0, 1.9), ground_points=10)
     frame = all_frames(OpenSceneAdapter(fx.root))[0]
-    assert any("lidar2ego is not identity" in w for w in frame.meta["warnings"])
+    assert any("lidar2ego is not identity" in w for w in frame.warnings)
     np.testing.assert_allclose(frame.load_points()[: len(fx.markers)], fx.markers, atol=1e-4)
 
 
@@ -581,7 +582,60 @@ def test_registry_lists_openscene_with_description_and_needs(fx):
     cls = get_adapter("openscene")
     assert cls is OpenSceneAdapter
     assert "OpenScene" in cls.description and "meta_datas/<split>" in cls.needs and "navsim_logs" in cls.needs
-    assert cls(fx.root, sweeps="2").scenes()  # the build's common sweeps option is accepted
+    # one merged cloud per 2 Hz frame: no sweeps option, so the build does not pass [lidar] sweeps
+    assert not has_option(cls, "sweeps")
+    with pytest.raises(DatasetError, match=r"openscene has no option 'sweeps'; known options: cameras .*cache_logs"):
+        open_adapter("openscene", fx.root, options={"sweeps": 2})
+
+
+def test_frame_pose_is_ego2global_of_the_log_entry(fx, adapter):
+    for frame in all_frames(adapter):
+        info = next(f for f in fx.frames() if f["token"] == frame.meta["token"])
+        T = frame.T_world_ego
+        assert T.shape == (4, 4) and T.dtype == np.float64 and np.all(np.isfinite(T))
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0) and T[3].tolist() == [0, 0, 0, 1]
+        np.testing.assert_allclose(T, info["ego2global"], atol=1e-9)
+        assert frame.warnings == []
+
+
+@pytest.mark.parametrize(
+    "options, expect",
+    [
+        ({"cache_logs": 0}, "openscene option cache_logs=0: expected a positive integer"),
+        ({"cache_logs": "many"}, "openscene option cache_logs='many': expected a positive integer"),
+        ({"cameras": []}, "openscene option cameras=[]: expected a list of names"),
+        ({"cameras": {"CAM_F0": 1}}, "openscene option cameras={'CAM_F0': 1}: expected a list of names"),
+    ],
+)
+def test_bad_option_value_is_a_one_line_dataset_error(fx, options, expect):
+    with pytest.raises(DatasetError) as info:
+        open_adapter("openscene", fx.root, options=options)
+    assert str(info.value).startswith(expect) and "\n" not in str(info.value)
+
+
+def test_data_identity_survives_moving_the_root_changes_with_a_pickle_and_caches_digests(tmp_path, monkeypatch):
+    import labelgen.adapters.openscene as osmod
+
+    monkeypatch.setenv("LABELGEN_CACHE_DIR", str(tmp_path / "cache"))
+    fx = write_openscene_fixture(tmp_path / "a" / "os", logs=2, frames=2, ground_points=10)
+    before = OpenSceneAdapter(fx.root).data_identity()
+    assert before["dataset"] == "openscene" and before["files"] == 2 * 2  # name+size and content per pickle
+    hashed = []
+    real_sha = osmod.file_sha256
+    monkeypatch.setattr(osmod, "file_sha256", lambda p: hashed.append(p) or real_sha(p))
+    assert OpenSceneAdapter(fx.root).data_identity() == before
+    assert hashed == []  # digests came from the cache
+    moved = tmp_path / "b" / "moved"
+    moved.parent.mkdir()
+    (tmp_path / "a" / "os").rename(moved)
+    assert OpenSceneAdapter(moved).data_identity() == before  # re-hashed at the new place, same digest
+    assert len(hashed) == 2
+    pkl = sorted((moved / "meta_datas" / "mini").glob("*.pkl"))[1]
+    infos = safe_load(pkl)
+    infos[0]["timestamp"] += 1  # same size, other content
+    rewrite_pickle(pkl, infos)
+    assert OpenSceneAdapter(moved).data_identity()["sha256"] != before["sha256"]
 
 
 def test_scene_index_is_cached_on_disk_and_rebuilt_when_a_pickle_changes(tmp_path, monkeypatch):
