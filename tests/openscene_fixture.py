@@ -1,4 +1,4 @@
-"""A small OpenScene v1.1 dataset written exactly per FORMATS.md section 6, from known geometry.
+"""A small OpenScene v1.1 dataset in the released on-disk layout, from known geometry.
 
 Public: :func:`write_openscene_fixture`, :class:`OpenSceneFixture`, :data:`CAMERAS`,
 :data:`DEFAULT_PCD_FIELDS`, :func:`write_pcd`, :func:`camera_to_ego`.
@@ -6,7 +6,7 @@ Public: :func:`write_openscene_fixture`, :class:`OpenSceneFixture`, :data:`CAMER
 Layout written (``layout="openscene"``; ``"navsim"`` writes ``navsim_logs/<split>`` instead of
 ``meta_datas/<split>``)::
 
-    root/meta_datas/<split>/<log>.pkl                   list of frame dicts (FORMATS 6.2), highest protocol
+    root/meta_datas/<split>/<log>.pkl                   list of frame dicts (OpenScene keys), highest protocol
     root/sensor_blobs/<split>/<log>/CAM_XX/<hex>.jpg    width x height JPEG, markers drawn as white dots
     root/sensor_blobs/<split>/<log>/MergedPointCloud/<hex>.pcd   binary PCD, ego frame, mixed field types
 
@@ -17,7 +17,7 @@ Known geometry (so tests can check every convention independently of the adapter
   ``cv2.projectPoints`` (an independent implementation of the pinhole + k1,k2,p1,p2,k3 model) puts
   it, shifted by half a pixel to labelgen's convention (pixel (i, j) covers [i, i+1) x [j, j+1)).
 * the LiDAR of each frame = markers + seeded random ground points, written in the EGO frame
-  (``p_ego = inv(T_world_ego) p_world``), as OpenScene does (FORMATS 6.5).
+  (``p_ego = inv(T_world_ego) p_world``), as OpenScene does.
 * cameras: camera -> ego extrinsics (``sensor2lidar_*``, despite the name) from a yaw per camera
   plus a small pitch; ego poses with UTM-sized translations and roll/pitch/yaw.
 """

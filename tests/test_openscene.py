@@ -1,4 +1,4 @@
-"""OpenScene adapter, restricted unpickler and binary PCD reader, on a fixture written per FORMATS.md 6."""
+"""OpenScene adapter, restricted unpickler and binary PCD reader, on a generated fixture in the released layout."""
 
 from __future__ import annotations
 

@@ -157,7 +157,7 @@ def test_top_pixel_poses_are_not_the_frame_pose_and_matter(fixture64):
 
 
 def _waymo_camera_model(p_world, pose, extrinsic, c):
-    """Hand-written Waymo global-shutter camera model (FORMATS.md 4.5), x-forward camera frame."""
+    """Hand-written Waymo global-shutter camera model, x-forward camera frame."""
     p_cam = (np.linalg.inv(pose @ extrinsic) @ np.append(p_world, 1.0))[:3]
     x, y, z = p_cam
     u_n, v_n = -y / x, -z / x

@@ -1,4 +1,4 @@
-"""Synthetic Waymo Open Dataset v2 segment with known geometry, written exactly per FORMATS.md 4.2.
+"""Synthetic Waymo Open Dataset v2 segment with known geometry, written with the released v2 column names and types.
 
 Public: :func:`write_waymo_fixture` -> :class:`WaymoFixture`.
 

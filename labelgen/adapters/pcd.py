@@ -3,8 +3,8 @@
 Public: :func:`read_pcd`, :func:`read_pcd_header`, :func:`parse_pcd_header`, :class:`PcdHeader`,
 :class:`PcdError`.
 
-The rules follow nuPlan's reference parser (``nuplan.database.utils.pointclouds.pointcloud``,
-see FORMATS.md 6.5) and the PCD v0.7 spec:
+The rules follow nuPlan's reference parser (``nuplan.database.utils.pointclouds.pointcloud``)
+and the PCD v0.7 spec:
 
 * The header is ASCII lines ``KEY value...`` up to and including the ``DATA`` line; lines starting
   with ``#`` and blank lines are skipped; keys are case-insensitive.
