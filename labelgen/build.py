@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labelgen import __version__
+from labelgen import __version__, scene_task
 from labelgen.config import dump_toml, label_config, label_hash, verdict_hash
 from labelgen.errors import LabelgenError
 from labelgen.filters.rules import thresholds_for
@@ -31,7 +31,6 @@ from labelgen.manifests.manifest import build_manifest, write_manifest
 from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporaries, file_sha256
 from labelgen.manifests.store import file_matches, read_record, write_record
 from labelgen.rejudge import rejudge_scene, rules_identity
-from labelgen import scene_task
 from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, verdict_meta
 from labelgen.types import Scene
 
