@@ -6,12 +6,12 @@ import json
 import shutil
 from pathlib import Path
 
+import counting_model
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-import counting_model
 from labelgen.cli import cli
 from labelgen.manifests.schema import KEY, LABEL_FIELDS, VERDICT_FIELDS
 from labelgen.manifests.store import FolderSchemaError, read_build
