@@ -1,4 +1,5 @@
-"""`labelgen verify`: a good build passes; flipped bytes, truncation, missing and unknown shards fail by name."""
+"""`labelgen verify`: a good build passes; flipped bytes, truncation, missing and unknown files,
+stale verdicts, key mismatches and wrong totals fail by name (schema version 2 folders)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,9 @@ from conftest import copy_build
 
 from labelgen.audit.cli import verify as verify_cmd
 from labelgen.audit.verify import verify_build
+from labelgen.manifests import store
 from labelgen.manifests.manifest import build_manifest, write_manifest
+from labelgen.manifests.shards import META_KEY, file_sha256, read_shard_info
 
 
 @pytest.fixture(scope="module")
@@ -30,41 +33,69 @@ def copy(build, tmp_path) -> Path:
     return dst
 
 
+def _manifest(out: Path) -> dict:
+    return json.loads((out / "manifest.json").read_text())
+
+
+def _scene(out: Path) -> str:
+    return _manifest(out)["shards"][0]["scenes"][0]
+
+
 def _shard(out: Path) -> Path:
-    return out / json.loads((out / "manifest.json").read_text())["shards"][0]["path"]
+    return out / _manifest(out)["shards"][0]["path"]
+
+
+def _verdicts(out: Path) -> Path:
+    return out / _manifest(out)["verdicts"][0]["path"]
 
 
 def _run(out: Path):
     return CliRunner().invoke(verify_cmd, [str(out), "--quiet"])
 
 
+def _rewrite(out: Path, path: Path, table: pa.Table) -> None:
+    """Overwrite a shard or verdict table (as another writer would), then its record and the
+    manifest, so that sizes and checksums match the new bytes."""
+    pq.write_table(table, path)
+    scene = _scene(out)
+    rec = store.read_record(out, scene)
+    part = "shard" if path.parent.name == "shards" else "verdicts"
+    st = path.stat()
+    rec[part] = {**rec[part], "bytes": st.st_size, "sha256": file_sha256(path), "mtime_ns": st.st_mtime_ns}
+    rec[part]["rows"] = table.num_rows
+    store.write_record(out, rec)
+    write_manifest(out, build_manifest(out))
+
+
 def test_good_build_verifies_and_decodes_every_blob(build):
     report = verify_build(build)
     assert report.ok, report.lines()
-    manifest = json.loads((build / "manifest.json").read_text())
-    assert report.shards == len(manifest["shards"])
+    manifest = _manifest(build)
+    assert report.shards == report.verdict_tables == len(manifest["shards"]) == len(manifest["verdicts"])
     assert report.rows == manifest["totals"]["images"]
     table = pq.read_table(_shard(build), columns=["depth", "lidar_depth"])
     n_blobs = sum(v is not None for c in ("depth", "lidar_depth") for v in table.column(c).to_pylist())
     assert report.blobs == n_blobs > 0
     result = _run(build)
     assert result.exit_code == 0, result.output
-    assert "OK" in result.output
+    assert "OK" in result.output and "1 verdict tables" in result.output
 
 
+@pytest.mark.parametrize("which", ["shard", "verdicts"])
 @pytest.mark.parametrize("where", [0.0, 0.37, 0.5, 0.999])
-def test_flipped_byte_anywhere_is_detected_by_sha256(copy, where):
-    shard = _shard(copy)
-    data = bytearray(shard.read_bytes())
+def test_flipped_byte_anywhere_is_detected_by_sha256(copy, where, which):
+    path = _shard(copy) if which == "shard" else _verdicts(copy)
+    data = bytearray(path.read_bytes())
     pos = min(int(where * len(data)), len(data) - 1)
     data[pos] ^= 0x01
-    shard.write_bytes(bytes(data))
+    path.write_bytes(bytes(data))
     report = verify_build(copy)
     assert not report.ok
-    assert any(p.path == "shards/" + shard.name and "sha256" in p.message for p in report.problems)
+    rel = f"{path.parent.name}/{path.name}"
+    assert any(p.path == rel and "sha256" in p.message for p in report.problems)
     result = _run(copy)
     assert result.exit_code == 1
-    assert shard.name in result.output and "sha256" in result.output
+    assert rel in result.output and "sha256" in result.output
 
 
 def test_truncated_shard_fails_naming_size_and_parquet(copy):
@@ -78,24 +109,36 @@ def test_truncated_shard_fails_naming_size_and_parquet(copy):
     assert _run(copy).exit_code == 1
 
 
-def test_missing_shard_fails_naming_it(copy):
-    shard = _shard(copy)
-    shard.unlink()
+@pytest.mark.parametrize("which", ["shards", "verdicts"])
+def test_missing_file_fails_naming_it(copy, which):
+    path = _shard(copy) if which == "shards" else _verdicts(copy)
+    path.unlink()
     report = verify_build(copy)
-    assert [str(p) for p in report.problems if "missing" in p.message] == [
-        f"shards/{shard.name}: missing: named in the manifest but not on disk (re-run the build to resume it)"
+    assert [str(p) for p in report.problems] == [
+        f"{which}/{path.name}: missing: named in the manifest but not on disk (re-run the build to resume it)"
     ]
     result = _run(copy)
-    assert result.exit_code == 1 and shard.name in result.output
+    assert result.exit_code == 1 and path.name in result.output
 
 
 def test_unknown_extra_shard_fails_naming_it(copy):
     shutil.copy(_shard(copy), copy / "shards" / "stray-scene.parquet")
     report = verify_build(copy)
     assert [p.path for p in report.problems] == ["shards/stray-scene.parquet"]
-    assert "unknown shard" in report.problems[0].message
+    assert "unknown shard" in report.problems[0].message and "second file of a scene" in report.problems[0].message
     result = _run(copy)
     assert result.exit_code == 1 and "stray-scene.parquet" in result.output
+
+
+def test_foreign_and_broken_parquet_files_are_findings_not_crashes(copy):
+    pq.write_table(pa.table({"x": [1, 2, 3]}), copy / "verdicts" / "foreign.parquet")
+    (copy / "shards" / "broken.parquet").write_bytes(b"PAR1 not really")
+    problems = {p.path: p.message for p in verify_build(copy).problems}
+    assert set(problems) == {"verdicts/foreign.parquet", "shards/broken.parquet"}
+    assert "unknown verdict table" in problems["verdicts/foreign.parquet"]
+    assert "foreign Parquet file" in problems["verdicts/foreign.parquet"]
+    assert "not a readable Parquet file" in problems["shards/broken.parquet"]
+    assert _run(copy).exit_code == 1
 
 
 def test_every_problem_is_reported_not_just_the_first(copy):
@@ -114,8 +157,7 @@ def test_undecodable_depth_blob_is_detected_even_with_a_matching_checksum(copy):
     k = next(i for i, b in enumerate(depth) if b is not None)
     depth[k] = b"\x89PNG not really"
     table = table.set_column(table.schema.get_field_index("depth"), "depth", pa.array(depth, pa.binary()))
-    pq.write_table(table.replace_schema_metadata(pf.schema_arrow.metadata), shard)
-    write_manifest(copy, build_manifest(copy))  # checksums now match the corrupt file
+    _rewrite(copy, shard, table.replace_schema_metadata(pf.schema_arrow.metadata))  # checksums match
     report = verify_build(copy)
     assert len(report.problems) == 1, report.lines()
     assert report.problems[0].path == f"shards/{shard.name}"
@@ -125,16 +167,96 @@ def test_undecodable_depth_blob_is_detected_even_with_a_matching_checksum(copy):
 def test_wrong_schema_version_and_row_count_are_problems(copy):
     shard = _shard(copy)
     pf = pq.ParquetFile(shard)
-    meta = json.loads(pf.schema_arrow.metadata[b"labelgen"])
+    meta = json.loads(pf.schema_arrow.metadata[META_KEY])
     meta["schema_version"] = 99
-    table = pf.read().replace_schema_metadata({b"labelgen": json.dumps(meta).encode()})
-    pq.write_table(table.slice(0, table.num_rows - 1), shard)
+    table = pf.read().replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
+    _rewrite(copy, shard, table.slice(0, table.num_rows - 1))
     manifest = build_manifest(copy)
     manifest["shards"][0]["rows"] += 1  # the manifest remembers one row more than the file has
     write_manifest(copy, manifest)
     msgs = [p.message for p in verify_build(copy).problems]
-    assert any("schema version 99" in m for m in msgs)
+    assert any("schema version 99" in m and "upgrade labelgen" in m for m in msgs)
     assert any("rows, the manifest recorded" in m for m in msgs)
+    assert any("no verdict for 0 rows" not in m and "verdicts of rows the shard does not hold" in m for m in msgs)
+
+
+def test_a_schema_1_folder_is_one_problem_naming_labelgen_upgrade(copy):
+    manifest = _manifest(copy)
+    manifest["schema_version"] = 1
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    report = verify_build(copy)
+    assert [p.path for p in report.problems] == ["manifest.json"]
+    assert f"`labelgen upgrade {copy}`" in report.problems[0].message
+    assert _run(copy).exit_code == 1
+
+
+def test_verdict_columns_inside_a_shard_are_named(copy):
+    shard = _shard(copy)
+    joined = store.read_scene(copy, shard)
+    _rewrite(copy, shard, joined.replace_schema_metadata(pq.ParquetFile(shard).schema_arrow.metadata))
+    msgs = [p.message for p in verify_build(copy).problems if p.path == f"shards/{shard.name}"]
+    assert any("verdict column(s) accepted, reasons, patterns" in m and "schema version 1" in m for m in msgs)
+
+
+def test_stale_verdicts_of_other_thresholds_are_named(copy):
+    """A second scene judged with another verdict hash than the manifest's (the first scene's)."""
+    scene = _scene(copy)
+    rows = store.read_scene(copy, _shard(copy)).to_pylist()
+    label_meta = read_shard_info(_shard(copy)).meta
+    verdict_meta = {**read_shard_info(_verdicts(copy)).meta, "verdict_sha256": "f" * 64}
+    other = "zz-" + scene  # sorts after the first scene, whose record heads the manifest
+    store.write_scene(copy, other, [{**r, "scene": other} for r in rows], label_meta, verdict_meta)
+    write_manifest(copy, build_manifest(copy))
+    report = verify_build(copy)
+    assert [p.path for p in report.problems] == [f"verdicts/{other}.parquet"], report.lines()
+    assert "stale verdicts" in report.problems[0].message and "--refilter" in report.problems[0].message
+
+
+def test_verdict_keys_must_equal_the_shard_keys(copy):
+    vpath = _verdicts(copy)
+    table = pq.read_table(vpath)
+    rows = table.to_pylist()
+    rows[0]["camera"] = "CAM_NOWHERE"
+    store.write_verdicts(vpath, rows, read_shard_info(vpath).meta)
+    _rewrite(copy, vpath, pq.read_table(vpath))
+    problems = [p for p in verify_build(copy).problems if p.path == f"verdicts/{vpath.name}"]
+    assert len(problems) == 1, problems
+    msg = problems[0].message
+    assert "stale verdicts" in msg and "no verdict for 1 rows" in msg and "CAM_NOWHERE" in msg
+
+
+def test_manifest_totals_must_equal_the_sums_over_the_verdict_tables(copy):
+    manifest = _manifest(copy)
+    manifest["totals"]["accepted"] += 1
+    manifest["rules"] = {**manifest["rules"], "low_overlap": manifest["rules"].get("low_overlap", 0) + 5}
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    msgs = [str(p) for p in verify_build(copy).problems]
+    assert len(msgs) == 2, msgs
+    assert any(m.startswith("manifest.json: totals.accepted is") for m in msgs)
+    assert any(m.startswith("manifest.json: rules") and "sums over the verdict tables" in m for m in msgs)
+
+
+def test_record_and_manifest_must_agree(copy):
+    scene = _scene(copy)
+    rec = store.read_record(copy, scene)
+    rec["shard"]["sha256"] = "0" * 64
+    store.write_record(copy, rec)  # the manifest was not rewritten from the records
+    msgs = [str(p) for p in verify_build(copy).problems]
+    assert len(msgs) == 1 and "differs from its record's" in msgs[0], msgs
+    store.record_path(copy, scene).unlink()
+    msgs = [str(p) for p in verify_build(copy).problems]
+    assert any(m.startswith(f"records/{scene}.json: missing") for m in msgs), msgs
+
+
+def test_a_scene_in_two_shards_is_a_problem(copy):
+    shard = _shard(copy)
+    dup = copy / "shards" / "dup.parquet"
+    shutil.copy(shard, dup)
+    manifest = _manifest(copy)
+    manifest["shards"].append({**manifest["shards"][0], "path": "shards/dup.parquet"})
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    msgs = [str(p) for p in verify_build(copy).problems]
+    assert any(m.startswith("shards/dup.parquet:") and "a scene in two shards" in m for m in msgs), msgs
 
 
 def test_missing_manifest_is_a_problem_not_a_crash(tmp_path):
@@ -142,9 +264,11 @@ def test_missing_manifest_is_a_problem_not_a_crash(tmp_path):
     assert not report.ok and report.problems[0].path == "manifest.json"
 
 
-def test_manifest_paths_outside_the_shards_folder_are_refused(copy):
-    manifest = json.loads((copy / "manifest.json").read_text())
-    manifest["shards"].append({"path": "../../etc/passwd", "rows": 1, "bytes": 1, "sha256": "0" * 64})
+def test_manifest_paths_outside_the_build_folders_are_refused(copy):
+    manifest = _manifest(copy)
+    manifest["shards"].append({"path": "../../etc/passwd", "scenes": ["x"], "rows": 1, "bytes": 1, "sha256": "0"})
+    manifest["verdicts"].append({"path": "shards/" + _shard(copy).name, "scene": "x", "rows": 1})
     (copy / "manifest.json").write_text(json.dumps(manifest))
     problems = verify_build(copy).problems
     assert any(p.path == "../../etc/passwd" and "refusing" in p.message for p in problems)
+    assert any(p.path.startswith("shards/") and "OUT/verdicts; refusing" in p.message for p in problems)

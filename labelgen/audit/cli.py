@@ -53,9 +53,11 @@ Example:
 @click.argument("out", type=click.Path(file_okay=False, exists=True))
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def verify(out: str, quiet: bool) -> None:
-    """Check every shard against the manifest (size, sha256, rows, schema, depth blobs).
+    """Check every shard and verdict table against the manifest and the scene records.
 
-    Exits 1 naming each problem; unknown shards in OUT/shards are problems too.
+    Re-hashes every file (size, sha256), checks rows, schema, depth blobs, verdict keys against
+    the shard's, stale verdicts and the manifest's totals. Exits 1 naming each problem; unknown
+    files in OUT/shards or OUT/verdicts are problems too.
     """
     from labelgen.audit.verify import verify_build
 

@@ -1,49 +1,62 @@
-"""``labelgen verify OUT``: prove a build folder is intact and readable.
+"""``labelgen verify OUT``: prove a build folder is intact, consistent and readable.
 
 Public: :func:`verify_build`, :class:`VerifyReport`, :class:`Problem`.
 
-Checks, for every shard named in ``OUT/manifest.json``:
+A build (schema version 2) is a label shard ``OUT/shards/<name>.parquet``, a verdict table
+``OUT/verdicts/<name>.parquet`` and a record ``OUT/records/<name>.json`` per scene, and
+``OUT/manifest.json`` written from the records. Checks:
 
-* the file exists inside ``OUT`` and has the recorded size and sha256 (a single flipped byte
-  anywhere in the file changes the sha256, so it is always detected);
-* it opens as Parquet, carries labelgen metadata with the expected schema version, has the
-  recorded row count and the expected columns and types (a missing nullable column that was
-  added after the schema version, e.g. a metric, is only a warning);
-* every ``depth`` and ``lidar_depth`` blob decodes as PNG-16 and has the row's width x height.
+* the manifest is JSON of this schema version (an older folder is one problem naming
+  ``labelgen upgrade OUT``);
+* every shard and verdict table the manifest names lies in ``OUT/shards`` / ``OUT/verdicts`` at the
+  scene's file name, exists with the listed size and sha256 (every file is re-hashed: one flipped
+  byte anywhere is found), and its manifest entry equals its scene's record (path, size, sha256,
+  rows, hashes);
+* each file opens as Parquet, carries labelgen metadata of this schema version, the right kind and
+  scene, the recorded row count, and exactly the Arrow schema of :func:`shard_schema` /
+  :func:`verdict_schema`;
+* every ``depth`` and ``lidar_depth`` blob decodes as PNG-16 at the row's width x height, and every
+  embedded ``image`` decodes;
+* a verdict table holds exactly the keys ``(scene, frame_index, camera)`` of its shard, once each;
+  its counts equal its record's; it was judged for the shard's label hash and with the manifest's
+  verdict hash (otherwise: "stale verdicts");
+* no scene is in two shards or two verdict tables, every shard has a verdict table;
+* the manifest's ``totals``, ``patterns`` and ``rules`` equal the sums over the verdict tables, and
+  its scenes and failed scenes are those of ``OUT/records``;
+* Parquet files in ``OUT/shards`` or ``OUT/verdicts`` that the manifest does not name are problems
+  (a foreign Parquet file is named as such); temporaries of a killed build are warnings (the next
+  build removes them).
 
-Parquet files in ``OUT/shards`` that the manifest does not name are reported as problems too (a
-manifest that does not describe the folder is a broken build). Temporaries of a killed build are
-reported as warnings: the next build removes them. Blobs are decoded one record batch at a time,
-so memory stays bounded by a batch whatever the shard size.
+Every problem is collected (not just the first), each naming the file. Blobs are decoded one
+record batch at a time, so memory stays bounded by a batch whatever the shard size.
 """
 
 from __future__ import annotations
 
 import json
+from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from labelgen.manifests.codec import CodecError, decode_depth_png16
 from labelgen.manifests.manifest import MANIFEST_NAME
-from labelgen.manifests.schema import SCHEMA_VERSION, shard_schema
-from labelgen.manifests.shards import META_KEY, file_sha256
+from labelgen.manifests.schema import KEY, VERDICT_FIELDS, shard_schema, verdict_schema
+from labelgen.manifests.shards import META_KEY, file_sha256, shard_name
+from labelgen.manifests.store import RECORDS_DIR, FolderSchemaError, check_schema, verdict_summary
 
 __all__ = ["verify_build", "VerifyReport", "Problem"]
 
-_BLOB_COLUMNS = ("depth", "lidar_depth")
-# Columns every shard of this schema version has; the others are nullable additions (metrics,
-# payloads, poses added later) that an older shard of the same version may lack.
-REQUIRED_COLUMNS = frozenset(
-    "dataset split scene frame_index timestamp_us camera image_path width height K distortion T_ego_cam "
-    "T_world_ego depth lidar_depth scale shift points residual accepted reasons patterns error".split()
-)
-# At most this many bad blobs are listed per shard and column; the rest are counted.
+_DEPTH_BLOBS = ("depth", "lidar_depth")
+# At most this many bad blobs (or keys) are listed per file and column; the rest are counted.
 _MAX_LISTED = 5
+_COUNTS = ("accepted", "rejected", "errors")
 
 
 @dataclass
@@ -63,8 +76,10 @@ class VerifyReport:
     problems: list[Problem] = field(default_factory=list)
     warnings: list[Problem] = field(default_factory=list)
     shards: int = 0
+    verdict_tables: int = 0
     rows: int = 0
     blobs: int = 0
+    images: int = 0
 
     @property
     def ok(self) -> bool:
@@ -74,79 +89,540 @@ class VerifyReport:
         """Human-readable result: one line per problem and warning, then a summary line."""
         out = [f"PROBLEM {p}" for p in self.problems] + [f"warning {w}" for w in self.warnings]
         status = "OK" if self.ok else f"FAILED ({len(self.problems)} problems)"
+        images = f", {self.images} embedded images decoded" if self.images else ""
         out.append(
-            f"verify {self.out}: {status}: {self.shards} shards, {self.rows} rows, {self.blobs} depth blobs decoded"
+            f"verify {self.out}: {status}: {self.shards} shards, {self.verdict_tables} verdict tables, "
+            f"{self.rows} rows, {self.blobs} depth blobs decoded{images}"
         )
         return out
 
+    def problem(self, path: str, message: str) -> None:
+        self.problems.append(Problem(path, message))
+
+
+@dataclass
+class _Scene:
+    """What verify learnt about one scene of the manifest."""
+
+    scene: str
+    shard_rel: str
+    record: dict[str, Any] | None = None
+    label_sha256: str | None = None
+    keys: list[tuple[Any, ...]] | None = None  # the shard's keys, in file order (None: unreadable)
+    errors: list[bool] | None = None
+    counts: dict[str, Any] | None = None  # from the verdict table (None: not computed)
+
 
 def verify_build(out: Path | str, progress: bool = False) -> VerifyReport:
-    """Check the build folder ``out`` against its manifest; never raises for a broken build.
-
-    Every problem found is collected (not just the first), each naming the file.
-    """
+    """Check the build folder ``out`` against its manifest and records; never raises for a broken build."""
     from tqdm import tqdm
 
     out = Path(out)
     report = VerifyReport(out=out)
-    manifest_path = out / MANIFEST_NAME
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except FileNotFoundError:
-        report.problems.append(
-            Problem(MANIFEST_NAME, "missing; is this a labelgen build folder? (`labelgen build` writes it)")
-        )
+    manifest = _load_manifest(out, report)
+    if manifest is None:
         return report
-    except (OSError, ValueError) as exc:
-        report.problems.append(Problem(MANIFEST_NAME, f"unreadable JSON ({exc}); rebuild it with `labelgen build`"))
+    shard_entries = manifest.get("shards")
+    verdict_entries = manifest.get("verdicts")
+    if not isinstance(shard_entries, list):
+        report.problem(MANIFEST_NAME, "has no 'shards' list; rebuild it with `labelgen build`")
         return report
-    entries = manifest.get("shards")
-    if not isinstance(entries, list):
-        report.problems.append(Problem(MANIFEST_NAME, "has no 'shards' list; rebuild it with `labelgen build`"))
-        return report
+    if not isinstance(verdict_entries, list):
+        report.problem(MANIFEST_NAME, "has no 'verdicts' list; rebuild it with `labelgen build`")
+        verdict_entries = []
+    fix = f"re-judge with `labelgen build --out {out} --refilter`"
 
     named: set[Path] = set()
-    total_rows = 0
-    for entry in tqdm(entries, desc="verify", unit="shard", disable=not progress, dynamic_ncols=True):
-        rel = str(entry.get("path", "")) if isinstance(entry, dict) else ""
-        if not rel:
-            report.problems.append(Problem(MANIFEST_NAME, f"shard entry without a path: {entry!r}"))
+    scenes: dict[str, _Scene] = {}
+    for entry in tqdm(shard_entries, desc="verify", unit="shard", disable=not progress, dynamic_ncols=True):
+        scene = _check_entry(out, entry, "shards", named, report)
+        if scene is None:
             continue
-        path = (out / rel).resolve()
-        if path.parent != (out / "shards").resolve():
-            # A manifest must not make verify (or a trainer) read files outside OUT/shards.
-            report.problems.append(Problem(rel, "manifest path is not a file in OUT/shards; refusing to read it"))
+        rel = entry["path"]
+        if scene in scenes:
+            report.problem(rel, f"scene {scene!r} is also in {scenes[scene].shard_rel}: a scene in two shards")
             continue
-        if path in named:
-            report.problems.append(Problem(rel, "named twice in the manifest"))
-            continue
-        named.add(path)
+        info = scenes[scene] = _Scene(scene=scene, shard_rel=rel)
+        info.record = _record(out, scene, report)
         report.shards += 1
-        total_rows += int(entry.get("rows") or 0)
-        _verify_shard(out, rel, path, entry, report)
+        _verify_shard(out, info, entry, report)
 
-    totals = manifest.get("totals") or {}
-    if isinstance(totals.get("images"), int) and totals["images"] != total_rows:
-        report.problems.append(
-            Problem(MANIFEST_NAME, f"totals.images is {totals['images']} but its shards hold {total_rows} rows")
+    manifest_vsha = manifest.get("verdict_sha256")
+    with_verdicts: dict[str, str] = {}
+    for entry in verdict_entries:
+        scene = _check_entry(out, entry, "verdicts", named, report)
+        if scene is None:
+            continue
+        rel = entry["path"]
+        if scene in with_verdicts:
+            report.problem(rel, f"scene {scene!r} also has {with_verdicts[scene]}: a scene with two verdict tables")
+            continue
+        with_verdicts[scene] = rel
+        info = scenes.get(scene)
+        if info is None:
+            report.problem(rel, f"verdict table of scene {scene!r}, which has no shard in the manifest")
+            continue
+        report.verdict_tables += 1
+        _verify_verdicts(out, info, entry, manifest_vsha, fix, report)
+    for scene, info in scenes.items():
+        if scene not in with_verdicts:
+            report.problem(info.shard_rel, f"scene {scene!r} has no verdict table in the manifest; {fix}")
+
+    _verify_totals(manifest, scenes, report)
+    _verify_records(out, manifest, scenes, report)
+    for folder in ("shards", "verdicts"):
+        _unknown_files(out, folder, named, scenes, report)
+    for folder in ("shards", "verdicts", RECORDS_DIR):
+        if (out / folder).is_dir():
+            for tmp in sorted((out / folder).glob(".*.tmp-*")):
+                report.warnings.append(
+                    Problem(_rel(out, tmp), "temporary of an interrupted build (the next build removes it)")
+                )
+    return report
+
+
+# --- the manifest and its entries ---------------------------------------------------------------
+
+
+def _load_manifest(out: Path, report: VerifyReport) -> dict[str, Any] | None:
+    try:
+        manifest = json.loads((out / MANIFEST_NAME).read_text())
+    except FileNotFoundError:
+        report.problem(MANIFEST_NAME, "missing; is this a labelgen build folder? (`labelgen build` writes it)")
+        return None
+    except (OSError, ValueError) as exc:
+        report.problem(MANIFEST_NAME, f"unreadable JSON ({exc}); rebuild it with `labelgen build`")
+        return None
+    if not isinstance(manifest, dict):
+        report.problem(MANIFEST_NAME, "not a JSON object; rebuild it with `labelgen build`")
+        return None
+    try:
+        check_schema(manifest, out / MANIFEST_NAME, out=out)
+    except FolderSchemaError as exc:
+        report.problem(MANIFEST_NAME, _strip_path(str(exc), out / MANIFEST_NAME))
+        return None
+    return manifest
+
+
+def _check_entry(out: Path, entry: Any, folder: str, named: set[Path], report: VerifyReport) -> str | None:
+    """The scene of a manifest entry whose path is a new file of ``OUT/<folder>`` at the scene's
+    name; None (with a problem) otherwise."""
+    rel = str(entry.get("path", "")) if isinstance(entry, dict) else ""
+    if not rel:
+        report.problem(MANIFEST_NAME, f"{folder} entry without a path: {entry!r}")
+        return None
+    path = (out / rel).resolve()
+    if path.parent != (out / folder).resolve():
+        # A manifest must not make verify (or a trainer) read files outside OUT/shards, OUT/verdicts.
+        report.problem(rel, f"manifest path is not a file in OUT/{folder}; refusing to read it")
+        return None
+    if path in named:
+        report.problem(rel, "named twice in the manifest")
+        return None
+    named.add(path)
+    scene = entry.get("scene") if folder == "verdicts" else _one_scene(entry.get("scenes"))
+    if not isinstance(scene, str):
+        report.problem(rel, f"manifest entry names no scene ({entry!r}); rebuild the manifest with `labelgen build`")
+        return None
+    expected = f"{folder}/{shard_name(scene)}.parquet"
+    if rel != expected:
+        report.problem(rel, f"scene {scene!r} belongs in {expected}; rebuild the manifest with `labelgen build`")
+    return scene
+
+
+def _one_scene(scenes: Any) -> str | None:
+    return scenes[0] if isinstance(scenes, list) and len(scenes) == 1 and isinstance(scenes[0], str) else None
+
+
+def _record(out: Path, scene: str, report: VerifyReport) -> dict[str, Any] | None:
+    rel = f"{RECORDS_DIR}/{shard_name(scene)}.json"
+    try:
+        rec = json.loads((out / rel).read_text())
+    except FileNotFoundError:
+        report.problem(rel, f"missing: the manifest lists scene {scene!r} but it has no record (re-run the build)")
+        return None
+    except (OSError, ValueError) as exc:
+        report.problem(rel, f"unreadable JSON ({exc}); delete it and re-run the build to redo the scene")
+        return None
+    if not isinstance(rec, dict) or rec.get("scene") != scene:
+        report.problem(rel, f"not the record of scene {scene!r}; delete it and re-run the build")
+        return None
+    if rec.get("status") != "built":
+        report.problem(rel, f"scene {scene!r} is recorded as {rec.get('status')!r} but the manifest lists its shard")
+        return None
+    return rec
+
+
+def _compare_record(
+    rel: str, entry: dict[str, Any], recorded: dict[str, Any], keys: Iterable[str], report: VerifyReport
+) -> None:
+    """The manifest entry of a file equals what its record says (the manifest is built from records)."""
+    for key in keys:
+        if key in entry and entry.get(key) != recorded.get(key):
+            report.problem(
+                rel,
+                f"manifest {key} {_short(entry.get(key))} differs from its record's {_short(recorded.get(key))} "
+                "(stale manifest: rewrite it with `labelgen build`)",
+            )
+
+
+def _check_file(out: Path, rel: str, entry: dict[str, Any], report: VerifyReport) -> bool:
+    """Size and sha256 of a listed file; False when it is missing."""
+    path = out / rel
+    if not path.is_file():
+        report.problem(rel, "missing: named in the manifest but not on disk (re-run the build to resume it)")
+        return False
+    size = path.stat().st_size
+    if "bytes" in entry and size != entry["bytes"]:
+        report.problem(rel, f"size is {size} bytes, the manifest recorded {entry['bytes']} (truncated?)")
+    if "sha256" in entry:
+        digest = file_sha256(path)
+        if digest != entry["sha256"]:
+            report.problem(
+                rel, f"sha256 mismatch: file {digest[:16]}..., manifest {str(entry['sha256'])[:16]}... (corrupt)"
+            )
+    return True
+
+
+def _open(out: Path, rel: str, kind: str, scene: str, report: VerifyReport) -> pq.ParquetFile | None:
+    """Open a listed Parquet file and check its labelgen metadata (version, kind, scene)."""
+    path = out / rel
+    try:
+        pf = pq.ParquetFile(path)
+    except Exception as exc:  # noqa: BLE001 - any reader failure is a verification finding
+        report.problem(rel, f"does not open as Parquet ({type(exc).__name__}: {exc})")
+        return None
+    meta = _meta(pf)
+    if meta is None:
+        report.problem(rel, "no 'labelgen' JSON in the Parquet metadata: not a labelgen file")
+        return pf
+    try:
+        check_schema(meta, path)
+    except FolderSchemaError as exc:
+        report.problem(rel, _strip_path(str(exc), path))
+    if meta.get("kind") != kind:
+        report.problem(rel, f"metadata kind is {meta.get('kind')!r}, expected {kind!r}")
+    if meta.get("scene") != scene:
+        report.problem(rel, f"metadata names scene {meta.get('scene')!r}, the manifest {scene!r}")
+    return pf
+
+
+def _meta(pf: pq.ParquetFile) -> dict[str, Any] | None:
+    raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
+    if raw is None:
+        return None
+    try:
+        meta = json.loads(raw)
+    except ValueError:
+        return None
+    return meta if isinstance(meta, dict) else None
+
+
+def _schema_problems(rel: str, actual: pa.Schema, expected: pa.Schema, report: VerifyReport) -> None:
+    """The file's Arrow schema must equal ``expected`` (names, order, types)."""
+    have = {f.name: f.type for f in actual}
+    want = {f.name: f.type for f in expected}
+    for name, typ in want.items():
+        if name not in have:
+            report.problem(rel, f"column {name!r} is missing")
+        elif not have[name].equals(typ):
+            report.problem(rel, f"column {name!r} has type {have[name]}, expected {typ}")
+    inside = [n for n in have if n not in want and n in VERDICT_FIELDS]
+    if inside:
+        report.problem(
+            rel,
+            f"has the verdict column(s) {', '.join(inside)}, which belong in OUT/verdicts (a shard of schema version 1?)",
+        )
+    for name in have:
+        if name not in want and name not in inside:
+            report.problem(rel, f"column {name!r} is not in the schema")
+    if [n for n in actual.names if n in want] != [n for n in expected.names if n in have]:
+        report.problem(rel, f"columns are in another order than the schema's ({', '.join(expected.names)})")
+
+
+# --- shards -------------------------------------------------------------------------------------
+
+
+def _verify_shard(out: Path, info: _Scene, entry: dict[str, Any], report: VerifyReport) -> None:
+    rel = info.shard_rel
+    rec = info.record
+    if rec is not None:
+        _compare_record(rel, entry, {**(rec.get("shard") or {}), "label_sha256": rec.get("label_sha256")},
+                        ("path", "rows", "bytes", "sha256", "label_sha256"), report)  # fmt: skip
+    info.label_sha256 = entry.get("label_sha256")
+    if not _check_file(out, rel, entry, report):
+        return
+    pf = _open(out, rel, "labels", info.scene, report)
+    if pf is None:
+        return
+    meta = _meta(pf) or {}
+    if "label_sha256" in entry and meta.get("label_sha256") != entry["label_sha256"]:
+        report.problem(
+            rel,
+            f"label_sha256 {_short(meta.get('label_sha256'))} differs from the manifest's "
+            f"{_short(entry['label_sha256'])} (rebuild the scene)",
+        )
+    info.label_sha256 = meta.get("label_sha256", info.label_sha256)
+    rows = pf.metadata.num_rows
+    if "rows" in entry and rows != entry["rows"]:
+        report.problem(rel, f"has {rows} rows, the manifest recorded {entry['rows']}")
+    report.rows += rows
+    _schema_problems(rel, pf.schema_arrow, shard_schema(), report)
+    names = pf.schema_arrow.names
+    if not all(k in names for k in (*KEY, "error")):
+        return
+    blobs = [c for c in (*_DEPTH_BLOBS, "image") if c in names]
+    columns = [*blobs, *(c for c in ("width", "height", *KEY, "error") if c in names)]
+    try:
+        keys, errors = _verify_blobs(rel, pf.iter_batches(columns=columns, batch_size=64), report)
+    except Exception as exc:  # noqa: BLE001 - a page that fails to decompress or parse is a finding
+        report.problem(rel, f"data pages do not read ({type(exc).__name__}: {exc})")
+        return
+    others = sorted({k[0] for k in keys if k[0] != info.scene})
+    if others:
+        report.problem(rel, f"holds rows of other scenes ({', '.join(map(repr, others[:5]))}): a scene in two files")
+    dups = [k for k, n in Counter(keys).items() if n > 1]
+    if dups:
+        report.problem(rel, f"{len(dups)} keys appear twice, e.g. {_key(dups[0])}")
+    info.keys, info.errors = keys, errors
+
+
+def _verify_blobs(
+    rel: str, batches: Iterable[pa.RecordBatch], report: VerifyReport
+) -> tuple[list[tuple[Any, ...]], list[bool]]:
+    """Decode every blob; returns the keys and error flags of the shard's rows, in file order."""
+    bad = dict.fromkeys((*_DEPTH_BLOBS, "image"), 0)
+    keys: list[tuple[Any, ...]] = []
+    errors: list[bool] = []
+    row0 = 0
+    for batch in batches:
+        cols = {name: batch.column(name).to_pylist() for name in batch.schema.names}
+        n = batch.num_rows
+        keys.extend(zip(*(cols[k] for k in KEY)))
+        errors.extend(e is not None for e in cols["error"])
+        for name in (*_DEPTH_BLOBS, "image"):
+            if name not in cols:
+                continue
+            for k, blob in enumerate(cols[name]):
+                if blob is None:  # rows with an error (or a degenerate alignment) carry no depth
+                    continue
+                where = _where(cols, k, row0)
+                h, w = cols.get("height", [None] * n)[k], cols.get("width", [None] * n)[k]
+                if name == "image":
+                    img = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+                    if img is None:
+                        bad[name] += 1
+                        if bad[name] <= _MAX_LISTED:
+                            report.problem(rel, f"image of {where} does not decode as JPEG/PNG")
+                    else:
+                        report.images += 1
+                    continue
+                try:
+                    arr = decode_depth_png16(blob)
+                except CodecError as exc:
+                    bad[name] += 1
+                    if bad[name] <= _MAX_LISTED:
+                        report.problem(rel, f"{name} blob of {where} does not decode ({exc})")
+                    continue
+                report.blobs += 1
+                if h is not None and w is not None and arr.shape != (h, w):
+                    bad[name] += 1
+                    if bad[name] <= _MAX_LISTED:
+                        report.problem(
+                            rel, f"{name} blob of {where} is {arr.shape[1]}x{arr.shape[0]}, the row says {w}x{h}"
+                        )
+        row0 += n
+    for name, count in bad.items():
+        if count > _MAX_LISTED:
+            report.problem(rel, f"{count - _MAX_LISTED} more bad {name} blobs")
+    return keys, errors
+
+
+# --- verdict tables -----------------------------------------------------------------------------
+
+
+def _verify_verdicts(
+    out: Path, info: _Scene, entry: dict[str, Any], manifest_vsha: Any, fix: str, report: VerifyReport
+) -> None:
+    rel = entry["path"]
+    rec = info.record
+    recorded = (rec or {}).get("verdicts") or {}
+    if rec is not None:
+        _compare_record(rel, entry, recorded, ("path", "rows", "bytes", "sha256", "verdict_sha256"), report)
+    if not _check_file(out, rel, entry, report):
+        return
+    pf = _open(out, rel, "verdicts", info.scene, report)
+    if pf is None:
+        return
+    meta = _meta(pf) or {}
+    vsha = meta.get("verdict_sha256")
+    if manifest_vsha is not None and vsha != manifest_vsha:
+        report.problem(
+            rel,
+            f"stale verdicts: judged with verdict_sha256 {_short(vsha)}, the manifest's is {_short(manifest_vsha)} "
+            f"(other thresholds or rules); {fix}",
+        )
+    elif "verdict_sha256" in entry and vsha != entry["verdict_sha256"]:
+        report.problem(
+            rel, f"stale verdicts: judged with verdict_sha256 {_short(vsha)}, the manifest lists "
+            f"{_short(entry['verdict_sha256'])}; {fix}",
+        )  # fmt: skip
+    if info.label_sha256 is not None and meta.get("label_sha256") not in (None, info.label_sha256):
+        report.problem(
+            rel,
+            f"stale verdicts: judged labels of label_sha256 {_short(meta.get('label_sha256'))}, the shard's is "
+            f"{_short(info.label_sha256)}; {fix}",
+        )
+    rows = pf.metadata.num_rows
+    if "rows" in entry and rows != entry["rows"]:
+        report.problem(rel, f"has {rows} rows, the manifest recorded {entry['rows']}")
+    _schema_problems(rel, pf.schema_arrow, verdict_schema(), report)
+    if not all(c in pf.schema_arrow.names for c in (*KEY, *VERDICT_FIELDS)):
+        return
+    try:
+        table = pf.read(columns=[*KEY, *VERDICT_FIELDS])
+    except Exception as exc:  # noqa: BLE001
+        report.problem(rel, f"data pages do not read ({type(exc).__name__}: {exc})")
+        return
+    vrows = table.to_pylist()
+    vkeys = [tuple(r[k] for k in KEY) for r in vrows]
+    dups = [k for k, n in Counter(vkeys).items() if n > 1]
+    if dups:
+        report.problem(rel, f"{len(dups)} keys have two verdicts, e.g. {_key(dups[0])}; {fix}")
+    if any(r["accepted"] is None or r["reasons"] is None or r["patterns"] is None for r in vrows):
+        report.problem(rel, "null verdict values (accepted, reasons and patterns are never null)")
+        return
+    if info.keys is None:  # the shard could not be read (already a problem): counts from the record
+        return
+    shard_keys, verdict_keys = set(info.keys), set(vkeys)
+    missing = [k for k in info.keys if k not in verdict_keys]
+    extra = [k for k in vkeys if k not in shard_keys]
+    if missing or extra:
+        parts = []
+        if missing:
+            parts.append(f"no verdict for {len(missing)} rows of the shard (e.g. {_key(missing[0])})")
+        if extra:
+            parts.append(f"{len(extra)} verdicts of rows the shard does not hold (e.g. {_key(extra[0])})")
+        report.problem(rel, f"stale verdicts: {'; '.join(parts)}; {fix}")
+        return
+    error_of = dict(zip(info.keys, info.errors or []))
+    errors = [error_of[k] for k in vkeys]
+    wrongly = sum(bool(r["accepted"]) and e for r, e in zip(vrows, errors))
+    if wrongly:
+        report.problem(rel, f"{wrongly} rows with an error are accepted; {fix}")
+    counts = verdict_summary(vrows, errors)
+    info.counts = counts
+    if rec is not None:
+        for key in (*_COUNTS, "patterns", "rules"):
+            if key in recorded and recorded[key] != counts[key]:
+                report.problem(
+                    rel,
+                    f"holds {key} {counts[key]}, its record says {recorded[key]} (stale record: {fix})",
+                )
+
+
+# --- totals, records, unknown files -------------------------------------------------------------
+
+
+def _verify_totals(manifest: dict[str, Any], scenes: dict[str, _Scene], report: VerifyReport) -> None:
+    """Manifest totals, patterns and rules against the sums over the verdict tables (a scene whose
+    table could not be read counts with its record's numbers; it is a problem of its own)."""
+    sums: Counter[str] = Counter()
+    patterns: Counter[str] = Counter()
+    rules: Counter[str] = Counter()
+    images = 0
+    for info in scenes.values():
+        rec = info.record or {}
+        counts = info.counts or rec.get("verdicts") or {}
+        images += len(info.keys) if info.keys is not None else int((rec.get("shard") or {}).get("rows") or 0)
+        for key in _COUNTS:
+            sums[key] += int(counts.get(key) or 0)
+        patterns.update(counts.get("patterns") or {})
+        rules.update(counts.get("rules") or {})
+    totals = manifest.get("totals")
+    if not isinstance(totals, dict):
+        report.problem(MANIFEST_NAME, "has no 'totals'; rebuild it with `labelgen build`")
+        return
+    failed = manifest.get("failed_scenes")
+    expected = {
+        "scenes": len(scenes),
+        "images": images,
+        **{k: sums[k] for k in _COUNTS},
+        "failed_scenes": len(failed) if isinstance(failed, list) else 0,
+    }
+    for key, value in expected.items():
+        if key in totals and totals[key] != value:
+            report.problem(MANIFEST_NAME, f"totals.{key} is {totals[key]} but the build holds {value}")
+    for key, counter in (("patterns", patterns), ("rules", rules)):
+        got = manifest.get(key)
+        want = dict(sorted((k, v) for k, v in counter.items() if v))
+        if isinstance(got, dict) and {k: v for k, v in got.items() if v} != want:
+            report.problem(MANIFEST_NAME, f"{key} {got} differ from the sums over the verdict tables {want}")
+
+
+def _verify_records(out: Path, manifest: dict[str, Any], scenes: dict[str, _Scene], report: VerifyReport) -> None:
+    """Every record is reflected in the manifest (built scenes listed, failed scenes in failed_scenes)."""
+    folder = out / RECORDS_DIR
+    if not folder.is_dir():
+        report.problem(RECORDS_DIR, "missing: a build folder of this schema has OUT/records (re-run the build)")
+        return
+    failed = {f.get("scene") for f in manifest.get("failed_scenes") or [] if isinstance(f, dict)}
+    recorded_failed: set[str] = set()
+    for path in sorted(folder.glob("*.json")):
+        rel = _rel(out, path)
+        try:
+            rec = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            if path.stem not in {shard_name(s) for s in scenes}:  # else already reported
+                report.problem(rel, f"unreadable JSON ({exc}); delete it and re-run the build to redo the scene")
+            continue
+        scene = rec.get("scene") if isinstance(rec, dict) else None
+        if not isinstance(scene, str) or path.name != f"{shard_name(scene)}.json":
+            report.problem(rel, "not a labelgen scene record (or not at its scene's name); delete it and re-run")
+            continue
+        if rec.get("status") == "built":
+            if scene not in scenes:
+                report.problem(rel, f"scene {scene!r} is built but not in the manifest (rewrite it: `labelgen build`)")
+        else:
+            recorded_failed.add(scene)
+            if scene not in failed:
+                report.problem(rel, f"scene {scene!r} failed but the manifest does not list it in failed_scenes")
+    for scene in sorted(s for s in failed - recorded_failed if isinstance(s, str)):
+        if scene not in scenes:
+            report.problem(MANIFEST_NAME, f"failed scene {scene!r} has no failed record in {RECORDS_DIR}/")
+
+
+def _unknown_files(out: Path, folder: str, named: set[Path], scenes: dict[str, _Scene], report: VerifyReport) -> None:
+    base = out / folder
+    if not base.is_dir():
+        if folder == "verdicts" and scenes:
+            report.problem(folder, "missing: a build folder of this schema has OUT/verdicts (re-run the build)")
+        return
+    for extra in sorted(base.glob("*.parquet")):
+        if extra.resolve() in named:
+            continue
+        what = "unknown shard" if folder == "shards" else "unknown verdict table"
+        try:
+            meta = _meta(pq.ParquetFile(extra))
+        except Exception as exc:  # noqa: BLE001 - a foreign or broken file is a finding, not a crash
+            why = f"not a readable Parquet file ({type(exc).__name__})"
+        else:
+            if meta is None:
+                why = "a foreign Parquet file (no labelgen metadata)"
+            else:
+                scene = meta.get("scene")
+                kind = {"labels": "label shard", "verdicts": "verdict table"}.get(meta.get("kind"), "file")
+                why = f"a labelgen {kind} of scene {scene!r}"
+                if scene in scenes:
+                    why += f", a second file of a scene the manifest lists in {scenes[scene].shard_rel}"
+        report.problem(
+            _rel(out, extra),
+            f"{what}: not named in the manifest ({why}); left from another build? remove it, or rebuild the "
+            "manifest with `labelgen build`",
         )
 
-    shards_dir = out / "shards"
-    if shards_dir.is_dir():
-        for extra in sorted(shards_dir.glob("*.parquet")):
-            if extra.resolve() not in named:
-                report.problems.append(
-                    Problem(
-                        _rel(out, extra),
-                        "unknown shard: not named in the manifest (left from another build? remove it, or rebuild "
-                        "the manifest with `labelgen build`)",
-                    )
-                )
-        for tmp in sorted(shards_dir.glob(".*.parquet.tmp-*")):
-            report.warnings.append(
-                Problem(_rel(out, tmp), "temporary of an interrupted build (the next build removes it)")
-            )
-    return report
+
+# --- helpers ------------------------------------------------------------------------------------
 
 
 def _rel(out: Path, path: Path) -> str:
@@ -156,98 +632,18 @@ def _rel(out: Path, path: Path) -> str:
         return str(path)
 
 
-def _verify_shard(out: Path, rel: str, path: Path, entry: dict[str, Any], report: VerifyReport) -> None:
-    problems = report.problems
-    if not path.is_file():
-        problems.append(Problem(rel, "missing: named in the manifest but not on disk (re-run the build to resume it)"))
-        return
-    size = path.stat().st_size
-    if "bytes" in entry and size != entry["bytes"]:
-        problems.append(Problem(rel, f"size is {size} bytes, the manifest recorded {entry['bytes']} (truncated?)"))
-    if "sha256" in entry:
-        digest = file_sha256(path)
-        if digest != entry["sha256"]:
-            problems.append(
-                Problem(
-                    rel, f"sha256 mismatch: file {digest[:16]}..., manifest {str(entry['sha256'])[:16]}... (corrupt)"
-                )
-            )
-    try:
-        pf = pq.ParquetFile(path)
-    except Exception as exc:  # noqa: BLE001 - any reader failure is a verification finding
-        problems.append(Problem(rel, f"does not open as Parquet ({type(exc).__name__}: {exc})"))
-        return
-    raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
-    if raw is None:
-        problems.append(Problem(rel, "no 'labelgen' key in the Parquet metadata: not a labelgen shard"))
-    else:
-        try:
-            meta = json.loads(raw)
-        except ValueError:
-            problems.append(Problem(rel, "the 'labelgen' Parquet metadata is not JSON"))
-            meta = {}
-        version = meta.get("schema_version")
-        if version != SCHEMA_VERSION:
-            problems.append(
-                Problem(rel, f"schema version {version!r}, this labelgen reads {SCHEMA_VERSION} (rebuild the scene)")
-            )
-    rows = pf.metadata.num_rows
-    if "rows" in entry and rows != entry["rows"]:
-        problems.append(Problem(rel, f"has {rows} rows, the manifest recorded {entry['rows']}"))
-    report.rows += rows
-    expected = shard_schema()
-    for fld in expected:
-        idx = pf.schema_arrow.get_field_index(fld.name)
-        if idx < 0:
-            if fld.name in REQUIRED_COLUMNS:
-                problems.append(Problem(rel, f"column {fld.name!r} is missing"))
-            else:  # nullable columns added without a schema bump are absent from older shards
-                report.warnings.append(Problem(rel, f"optional column {fld.name!r} is absent (older build)"))
-        elif not pf.schema_arrow.field(idx).type.equals(fld.type):
-            problems.append(
-                Problem(rel, f"column {fld.name!r} has type {pf.schema_arrow.field(idx).type}, expected {fld.type}")
-            )
-    columns = [c for c in (*_BLOB_COLUMNS, "width", "height", "frame_index", "camera") if c in pf.schema_arrow.names]
-    try:
-        _verify_blobs(rel, pf.iter_batches(columns=columns, batch_size=64), report)
-    except Exception as exc:  # noqa: BLE001 - a page that fails to decompress or parse is a finding
-        problems.append(Problem(rel, f"data pages do not read ({type(exc).__name__}: {exc})"))
+def _strip_path(message: str, path: Path) -> str:
+    """``check_schema``'s message without its leading ``<path>: `` (a Problem names the file)."""
+    prefix = f"{path}: "
+    return message[len(prefix) :] if message.startswith(prefix) else message
 
 
-def _verify_blobs(rel: str, batches: Iterable[pa.RecordBatch], report: VerifyReport) -> None:
-    bad = dict.fromkeys(_BLOB_COLUMNS, 0)
-    row0 = 0
-    for batch in batches:
-        cols = {name: batch.column(name).to_pylist() for name in batch.schema.names}
-        n = batch.num_rows
-        for name in _BLOB_COLUMNS:
-            if name not in cols:
-                continue
-            for k, blob in enumerate(cols[name]):
-                if blob is None:  # rows with an error (or a degenerate alignment) carry no depth
-                    continue
-                where = _where(cols, k, row0)
-                try:
-                    arr = decode_depth_png16(blob)
-                except CodecError as exc:
-                    bad[name] += 1
-                    if bad[name] <= _MAX_LISTED:
-                        report.problems.append(Problem(rel, f"{name} blob of {where} does not decode ({exc})"))
-                    continue
-                report.blobs += 1
-                h, w = cols.get("height", [None] * n)[k], cols.get("width", [None] * n)[k]
-                if h is not None and w is not None and arr.shape != (h, w):
-                    bad[name] += 1
-                    if bad[name] <= _MAX_LISTED:
-                        report.problems.append(
-                            Problem(
-                                rel, f"{name} blob of {where} is {arr.shape[1]}x{arr.shape[0]}, the row says {w}x{h}"
-                            )
-                        )
-        row0 += n
-    for name, count in bad.items():
-        if count > _MAX_LISTED:
-            report.problems.append(Problem(rel, f"{count - _MAX_LISTED} more bad {name} blobs"))
+def _short(value: Any) -> str:
+    return f"{value[:12]}..." if isinstance(value, str) and len(value) > 16 else repr(value)
+
+
+def _key(key: tuple[Any, ...]) -> str:
+    return f"scene {key[0]} frame {key[1]} camera {key[2]}"
 
 
 def _where(cols: dict[str, list], k: int, row0: int) -> str:
