@@ -5,7 +5,8 @@ scale-only weighted median per anchor: O(N^2) time and memory. Both minimise the
 ``sum_i w_i |s d_i + t - l_i|`` with ``w_i = 1 / l_i``; the table reports both objective values
 (evaluated identically in float64) and their relative difference, which must be <= 1e-6.
 
-Data: LiDAR depth ``l`` from the real nuScenes CAM_FRONT keyframe in ``../shared/data/real``
+Data: LiDAR depth ``l`` from a real nuScenes CAM_FRONT keyframe, the v1.0-mini layout in
+``$LABELGEN_REAL_SAMPLES/nuscenes`` (without it the "image" row is skipped)
 (projected with labelgen.geometry.lidar_depth_image: z-buffer + see-through removal). The "image"
 row uses every LiDAR pixel of that image; the 1k/4k/16k/... rows draw LiDAR depths from the same
 image with replacement and a 0.1% jitter (so points stay distinct). Model depth ``d`` is the
@@ -23,6 +24,7 @@ Needs ``pip install --no-deps dlr-moge utils3d`` for the MoGe column (skipped wi
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from pathlib import Path
@@ -31,7 +33,9 @@ import numpy as np
 
 from labelgen.align import roe, roe_objective
 
-REAL_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real" / "nuscenes"
+# LABELGEN_REAL_SAMPLES: a folder of small real dataset samples, one folder per dataset (nuscenes/ ...).
+REAL_SAMPLES = os.environ.get("LABELGEN_REAL_SAMPLES")
+REAL_ROOT = Path(REAL_SAMPLES) / "nuscenes" if REAL_SAMPLES else None
 # MoGe holds about a dozen (N, N) float64 tensors at its peak (anchored copies of d, l, w, their
 # sign-flipped versions, ratios, sort indices, cumulative sums, the loss); measured RSS growth is
 # ~100 bytes per pair at N=2k-4k. Runs that would need more than this share of RAM are skipped.
@@ -41,6 +45,8 @@ MOGE_MAX_RAM_SHARE = 0.3
 
 def real_lidar_depths() -> tuple[np.ndarray | None, str]:
     """All LiDAR depths of the real nuScenes CAM_FRONT keyframe image, or ``None`` and a note."""
+    if REAL_ROOT is None:
+        return None, "no real nuScenes sample (set LABELGEN_REAL_SAMPLES to a folder holding nuscenes/v1.0-mini)"
     if not (REAL_ROOT / "v1.0-mini").is_dir():
         return None, f"real nuScenes sample not found at {REAL_ROOT.resolve()}"
     from labelgen.adapters.nuscenes import NuScenesAdapter

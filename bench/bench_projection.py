@@ -2,7 +2,7 @@
 
 Usage::
 
-    .venv/bin/python bench/bench_projection.py [--root ../shared/data/real/nuscenes] [--repeats 30] [--quick]
+    .venv/bin/python bench/bench_projection.py [--root NUSCENES_ROOT] [--repeats 30] [--quick]
         [--geometry-module path/to/geometry.py]   # time another version of labelgen/geometry.py
 
 Rows (median and min over repeats, same data, same process, BLAS limited to one thread):
@@ -80,12 +80,20 @@ def _load_geometry(path: str | None):
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--root", default=str(REPO / ".." / "shared" / "data" / "real" / "nuscenes"))
+    samples = os.environ.get("LABELGEN_REAL_SAMPLES")  # a folder of small real dataset samples
+    ap.add_argument(
+        "--root",
+        default=str(Path(samples) / "nuscenes") if samples else None,
+        help="a nuScenes v1.0-mini layout with one keyframe (default: $LABELGEN_REAL_SAMPLES/nuscenes)",
+    )
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--quick", action="store_true", help="2 repeats: a smoke run for CI")
     ap.add_argument("--geometry-module", default=None, help="a geometry.py file to time instead of labelgen's")
     args = ap.parse_args()
     repeats = 2 if args.quick else args.repeats
+    if args.root is None:
+        print("no nuScenes sample: pass --root (a v1.0-mini layout) or set LABELGEN_REAL_SAMPLES", file=sys.stderr)
+        return 2
     root = Path(args.root).resolve()
     if not (root / "v1.0-mini").is_dir():
         print(f"nuScenes sample not found at {root} (expected v1.0-mini/); pass --root", file=sys.stderr)

@@ -17,7 +17,7 @@ Plus the false rejection rate on clean images (with the rules that rejected them
 of the accepted labels against the synthetic truth (per image over the pixels where both the label
 and the truth have depth, then the mean over images; pooled over pixels in brackets).
 
-Targets (issue 3): recall >= 0.95 every pattern, attribution >= 0.9, false rejection <= 5 %,
+Targets: recall >= 0.95 every pattern, attribution >= 0.9, false rejection <= 5 %,
 accepted-label AbsRel <= 0.03.
 
 Usage::

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# GPU check for the MoGe-2 backend and the pipelined scene loop (issue 7). Run from anywhere:
+# GPU check for the MoGe-2 backend and the pipelined scene loop. Run from anywhere:
 #
 #   bash bench/gpu_check.sh                 # on the GPU machine, ~3-5 min (H100)
 #   DEVICE=cpu bash bench/gpu_check.sh      # smoke test of the script itself on CPU (tiny model only)

@@ -6,6 +6,7 @@ scripts from rotting.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +14,9 @@ from pathlib import Path
 import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "bench"
+# The small real dataset samples next to the checkout; benchmarks find them via LABELGEN_REAL_SAMPLES.
+REAL_SAMPLES = (BENCH.parent / ".." / "shared" / "data" / "real").resolve()
+NEEDS_REAL = {"projection": "nuscenes"}
 sys.path.insert(0, str(BENCH))
 from run_all import BENCHMARKS  # noqa: E402
 
@@ -25,7 +29,11 @@ ALLOWED_EXIT = {"filter_quality": (0, 1)}
 @pytest.mark.parametrize("name", sorted(BENCHMARKS))
 def test_benchmark_smoke_run_prints_its_table(name):
     script, _, quick = BENCHMARKS[name]
-    proc = subprocess.run([sys.executable, str(BENCH / script), *quick], capture_output=True, text=True, timeout=600)
+    if name in NEEDS_REAL and not (REAL_SAMPLES / NEEDS_REAL[name]).is_dir():
+        pytest.skip(f"real {NEEDS_REAL[name]} sample not found at {REAL_SAMPLES / NEEDS_REAL[name]}")
+    env = {**os.environ, "LABELGEN_REAL_SAMPLES": str(REAL_SAMPLES)}
+    cmd = [sys.executable, str(BENCH / script), *quick]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode in ALLOWED_EXIT.get(name, (0,)), proc.stdout[-2000:] + proc.stderr[-4000:]
     assert "Traceback" not in proc.stderr, proc.stderr[-4000:]
     lines = [line for line in proc.stdout.splitlines() if line.strip()]
