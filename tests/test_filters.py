@@ -223,7 +223,7 @@ def test_vectorised_evaluation_equals_row_by_row():
 # --------------------------------------------------------------------------------------------------
 # packaged defaults and config
 
-# The DVGT values: abs_rel / delta1 / scale / shift / overlap / points / uv spread.
+# DVGT's published values: abs_rel / delta1 / scale / shift / overlap / points / uv spread.
 DVGT = {
     "nuscenes": (0.2915, 0.5771, (0.7, 1.3), (-3.56, 3.28), 97.0, 645, 75.775),
     "kitti": (0.1740, 0.7465, (0.3949, 1.6221), (-6.0920, 4.0332), 99.54, 3371, 60),

@@ -3,8 +3,8 @@
 Public: :func:`cast_sweep`, :func:`points_to_bin`, :data:`REFLECTIVITY`.
 
 A sweep is cast from the sensor pose at the sweep timestamp, i.e. the point cloud is what a
-perfectly motion-compensated sweep would be (nuScenes states its sweeps are compensated to the
-sweep timestamp; FORMATS.md 1.5). Each beam keeps its nearest return within the range limits;
+perfectly motion-compensated sweep would be (third-party nuScenes converters describe its sweeps as
+compensated to the sweep timestamp; the official sources do not say). Each beam keeps its nearest return within the range limits;
 ranges get 1 cm Gaussian noise. Points are written in the LiDAR sensor frame as the nuScenes
 ``.pcd.bin`` record: float32 x, y, z, intensity (0..255), ring index.
 """

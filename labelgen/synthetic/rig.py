@@ -3,7 +3,7 @@
 Public: :data:`CAMERA_CHANNELS`, :data:`LIDAR_CHANNEL`, :class:`CameraSpec`, :class:`LidarSpec`,
 :func:`make_cameras`, :func:`make_lidar`, :func:`lidar_ray_dirs`.
 
-Values follow the real nuScenes calibration (``../shared/data/real/nuscenes``): camera yaws of
+Values follow the real nuScenes calibration (of a v1.0-mini keyframe): camera yaws of
 0, +-55, +-110 and 180 degrees, about 1.5 m high, intrinsics of the 1600x900 images scaled to the
 generated size (fx ~ 0.79 W; CAM_BACK has nuScenes' shorter focal length, fx ~ 0.51 W), and the
 LiDAR on the roof at 1.84 m with its x axis to the right and y forward (rotation -90 deg about z).

@@ -1,4 +1,4 @@
-"""Writer of the nuScenes v1.0 layout (FORMATS.md section 1) for the synthetic world.
+"""Writer of the nuScenes v1.0 layout (``docs/formats.md``, nuScenes) for the synthetic world.
 
 Public: :class:`NuScenesWriter`, :func:`token`, :func:`write_npz`.
 
