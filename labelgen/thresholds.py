@@ -98,55 +98,58 @@ class ThresholdKey:
         return -INF if self.bound == "min" else INF
 
     def range_text(self) -> str:
-        lo = "-inf" if self.lo == -INF else f"{self.lo:g}"
-        hi = "inf" if self.hi == INF else f"{self.hi:g}"
-        return f"[{lo}, {hi}]" if self.hi != INF else f"[{lo}, inf)"
+        """The finite values that make sense, e.g. ``[0, 1]``, ``[0, inf)``, ``any finite number``."""
+        if self.lo == -INF and self.hi == INF:
+            return "any finite number"
+        lo = "(-inf" if self.lo == -INF else f"[{self.lo:g}"
+        hi = "inf)" if self.hi == INF else f"{self.hi:g}]"
+        return f"{lo}, {hi}"
 
 
 THRESHOLDS: tuple[ThresholdKey, ...] = (
     ThresholdKey(
         "abs_rel_max", "abs_rel", "max", "reject", "ratio", 0.0, INF,
-        "reject when the aligned depth's mean relative error against LiDAR, mean |a - l| / l, is above",
+        "mean abs(a - l) / l of the aligned depth a against the LiDAR depth l",
     ),
     ThresholdKey(
         "delta1_min", "delta1", "min", "reject", "share 0..1", 0.0, 1.0,
-        "reject when the share of LiDAR pixels with max(a/l, l/a) < 1.25 is below",
+        "share of LiDAR pixels with max(a/l, l/a) < 1.25",
     ),
     ThresholdKey(
         "scale_min", "scale", "min", "reject", "factor", 0.0, INF,
-        "reject when the alignment's scale is below (not judged for a degenerate alignment)",
+        "scale of the alignment (not judged when it is degenerate)",
     ),
     ThresholdKey(
         "scale_max", "scale", "max", "reject", "factor", 0.0, INF,
-        "reject when the alignment's scale is above (not judged for a degenerate alignment)",
+        "scale of the alignment (not judged when it is degenerate)",
     ),
     ThresholdKey(
         "shift_min", "shift", "min", "reject", "m", -INF, INF,
-        "reject when the alignment's shift is below (not judged for a degenerate alignment)",
+        "shift of the alignment (not judged when it is degenerate)",
     ),
     ThresholdKey(
         "shift_max", "shift", "max", "reject", "m", -INF, INF,
-        "reject when the alignment's shift is above (not judged for a degenerate alignment)",
+        "shift of the alignment (not judged when it is degenerate)",
     ),
     ThresholdKey(
         "overlap_min", "overlap", "min", "reject", "percent 0..100", 0.0, 100.0,
-        "reject when the percent of LiDAR pixels inside the model's valid mask is below",
+        "percent of LiDAR pixels inside the model's valid mask",
     ),
     ThresholdKey(
         "lidar_points_min", "lidar_points", "min", "reject", "pixels", 0.0, INF,
-        "reject when the number of LiDAR pixels (after the z-buffer) is below",
+        "number of LiDAR pixels (after the z-buffer)",
     ),
     ThresholdKey(
         "uv_spread_min", "uv_spread", "min", "reject", "px at 512 px width", 0.0, INF,
-        "reject when the mean of std(u), std(v) of the LiDAR pixels is below",
+        "mean of std(u) and std(v) of the LiDAR pixel centres",
     ),
     ThresholdKey(
         "exposure_max", "exposure", "max", "attribution", "share 0..1", 0.0, 1.0,
-        "'bad exposure' when the share of grey values <= 5 or >= 250 is above (never rejects)",
+        "share of grey values <= 5 or >= 250; above the key: 'bad exposure' (never rejects)",
     ),
     ThresholdKey(
         "sharpness_min", "sharpness", "min", "attribution", "grey level^2 at 512 px width", 0.0, INF,
-        "'blurred' when the variance of the Laplacian is below (never rejects)",
+        "variance of the Laplacian; below the key: 'blurred' (never rejects)",
     ),
 )  # fmt: skip
 THRESHOLD_SPECS: dict[str, ThresholdKey] = {t.name: t for t in THRESHOLDS}
@@ -310,14 +313,14 @@ def _md_number(v: float) -> str:
 def thresholds_markdown() -> str:
     """Markdown tables of the keys (meaning, unit, valid range) and of the packaged defaults."""
     lines = [
-        "| key | role | fires / blames when | unit | valid values |",
-        "|---|---|---|---|---|",
+        "| key | role | fires when | metric | unit | valid values |",
+        "|---|---|---|---|---|---|",
     ]
     for t in THRESHOLDS:
         op = "<" if t.bound == "min" else ">"
         lines.append(
-            f"| `{t.name}` | {t.role} | `{t.metric} {op} {t.name}`: {t.meaning} | {t.unit} | "
-            f"{t.range_text()} or `{_md_number(t.disabled)}` (off) |"
+            f"| `{t.name}` | {t.role} | `{t.metric} {op} {t.name}` | {t.meaning} | {t.unit} | "
+            f"{t.range_text()}, or `{_md_number(t.disabled)}` (off) |"
         )
     packaged = _packaged()
     names = [DEFAULT_TABLE] + sorted(n for n in packaged if n != DEFAULT_TABLE)

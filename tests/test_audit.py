@@ -201,6 +201,7 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
 
 def test_errors_section_lists_every_failed_sample_and_scene(build, tmp_path):
     from labelgen.manifests.manifest import build_manifest, write_manifest
+    from labelgen.manifests.store import write_failure
 
     out = tmp_path / "labels"
     shutil.copytree(build, out)
@@ -211,8 +212,8 @@ def test_errors_section_lists_every_failed_sample_and_scene(build, tmp_path):
     errors[1] = "samples/CAM_X/broken.jpg: image is empty or corrupt"
     table = table.set_column(table.schema.get_field_index("error"), "error", pa.array(errors, pa.string()))
     pq.write_table(table.replace_schema_metadata(pf.schema_arrow.metadata), path)
-    failed = [{"scene": "scene-9999", "error": "DatasetError: scene-9999: sample table broken"}]
-    write_manifest(out, build_manifest(out, failed_scenes=failed))
+    write_failure(out, "scene-9999", "DatasetError: scene-9999: sample table broken", None)
+    write_manifest(out, build_manifest(out))
     result = run_audit(out, examples=0, progress=False)
     text = result.index.read_text()
     assert result.counts["errors"] == 1

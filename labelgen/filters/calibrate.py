@@ -2,7 +2,7 @@
 
 Public: :data:`KEEP`, :data:`ALL`, :data:`LOOSEN_MARGIN`, :class:`Bound`, :data:`BOUNDS`,
 :data:`METRIC_BOUNDS`, :class:`CalibrateError`, :func:`parse_drop`, :func:`load_metrics`, :func:`build_metrics`,
-:func:`load_build_metrics`, :class:`BuildMetrics`, :class:`Proposal`, :func:`propose_thresholds`,
+:func:`load_build_metrics`, :func:`current_thresholds`, :class:`BuildMetrics`, :class:`Proposal`, :func:`propose_thresholds`,
 :func:`rejection_table`, :func:`format_table`, :func:`calibrated_config`, :func:`write_atomic`,
 :class:`CalibrationResult`, :func:`calibrate_build`.
 
@@ -71,6 +71,7 @@ __all__ = [
     "load_metrics",
     "build_metrics",
     "load_build_metrics",
+    "current_thresholds",
     "BuildMetrics",
     "Proposal",
     "propose_thresholds",
@@ -193,7 +194,8 @@ def load_metrics(out: Path | str) -> pa.Table:
 
 @dataclass
 class BuildMetrics:
-    """The metric columns of a build's error-free rows (float arrays, NaN = missing) and its metadata."""
+    """The metric columns of a build's error-free rows (float arrays, NaN = missing) and its metadata
+    (``config``: the build's settings from the shard metadata)."""
 
     columns: dict[str, np.ndarray]
     dataset: str | None
@@ -227,6 +229,26 @@ def build_metrics(table: pa.Table) -> BuildMetrics:
 def load_build_metrics(out: Path | str) -> BuildMetrics:
     """:func:`build_metrics` of :func:`load_metrics` ``(out)``."""
     return build_metrics(load_metrics(out))
+
+
+def current_thresholds(out: Path | str, bm: BuildMetrics) -> tuple[dict[str, float], str]:
+    """The thresholds the build's verdicts were judged with, and where they came from.
+
+    From ``OUT/manifest.json`` (``thresholds``, recorded with the verdicts), else from a ``[filter]``
+    table in the shard metadata (older builds), else the packaged defaults of the dataset.
+    """
+    path = Path(out) / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError):
+        manifest = {}
+    recorded = manifest.get("thresholds")
+    if isinstance(recorded, dict) and recorded:
+        name = bm.dataset or DEFAULT_TABLE
+        return thresholds_for({**packaged_defaults(), name: recorded}, name), f"{path} (thresholds)"
+    if isinstance((bm.config or {}).get("filter"), dict):
+        return thresholds_for(bm.config["filter"], bm.dataset), "the shard metadata ([filter])"
+    return thresholds_for({}, bm.dataset), f"the packaged defaults of {bm.dataset or DEFAULT_TABLE}"
 
 
 # --- proposing -----------------------------------------------------------------------------------
@@ -447,16 +469,17 @@ def calibrate_build(
 
     out = Path(out)
     bm = load_build_metrics(out)
-    current = thresholds_for((bm.config or {}).get("filter"), bm.dataset)
+    current, source = current_thresholds(out, bm)
     now = rejection_table(bm.columns, current)
+    notes = [f"current thresholds ({bm.dataset or DEFAULT_TABLE}) from {source}"]
     asked = {m: p for m, p in (drops or {}).items() if p != KEEP}
     if not asked:
-        note = "nothing proposed (no --drop METRIC=P% given); the table shows the current thresholds"
-        return CalibrationResult(format_table(current, now), None, current, None, [note])
+        notes.append("nothing proposed (no --drop METRIC=P% given); the table shows what the current thresholds reject")
+        return CalibrationResult(format_table(current, now), None, current, None, notes)
     proposal = propose_thresholds(bm.columns, current, drops, bm.dataset)
     new = rejection_table(bm.columns, proposal.thresholds)
     text = format_table(current, now, proposal, new)
-    notes = [f"no proposal for {m}: {why}; its threshold is kept" for m, why in proposal.skipped.items()]
+    notes += [f"no proposal for {m}: {why}; its threshold is kept" for m, why in proposal.skipped.items()]
     if not proposal.proposed:
         notes.append("nothing proposed; no config written")
         return CalibrationResult(text, None, current, proposal, notes)

@@ -1,0 +1,147 @@
+"""Audit figures: matplotlib plots and example overlays of an :class:`~labelgen.audit.data.AuditContext`
+as PNG bytes (nothing is written here).
+
+Public: :func:`histogram_png`, :func:`sensitivity_png`, :func:`alignment_pngs`, :func:`example_pngs`,
+:func:`figure`, :func:`to_png`.
+
+matplotlib is used without pyplot (no global backend state): each figure gets its own Agg canvas.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import cv2
+import numpy as np
+
+from labelgen.audit.data import AuditContext, Example, Histogram, SensitivityPlot
+
+__all__ = ["figure", "to_png", "histogram_png", "sensitivity_png", "alignment_pngs", "example_pngs"]
+
+THUMB_WIDTH = 480
+_COLOURS = ["#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"]
+
+
+def figure(w: float = 5.0, h: float = 3.2) -> Any:
+    """A matplotlib ``Figure`` with its own Agg canvas."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h), dpi=100)
+    FigureCanvasAgg(fig)  # attaches itself to the figure
+    return fig
+
+
+def to_png(fig: Any) -> bytes:
+    """The figure as PNG bytes (tight layout)."""
+    import io
+
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def _thr_lines(ax: Any, h: Histogram) -> None:
+    datasets = sorted({ds for _, ds, _, _ in h.lines})
+    for key, ds, value, style in h.lines:
+        colour = _COLOURS[datasets.index(ds) % len(_COLOURS)]
+        label = f"{key} = {value:g}" + (f" ({ds})" if h.several_datasets else "")
+        ax.axvline(value, color=colour, ls=style, lw=1.5, label=label)
+
+
+def _hist(ax: Any, values: np.ndarray, log: bool = False) -> None:
+    v = values[np.isfinite(values)]
+    if log:
+        v = v[v > 0]
+    if v.size == 0:
+        ax.text(0.5, 0.5, "no values", ha="center", va="center", transform=ax.transAxes)
+        return
+    if log and v.max() / max(v.min(), 1e-12) > 50:
+        bins: Any = np.geomspace(v.min(), v.max() * 1.0001, 50)
+        ax.set_xscale("log")
+    else:
+        bins = 50
+    ax.hist(v, bins=bins, color="#4c78a8", alpha=0.85)
+
+
+def histogram_png(h: Histogram, title: str | None = None) -> bytes:
+    """A metric's histogram with its threshold lines (dashed: reject, dotted: attribution)."""
+    fig = figure()
+    ax = fig.add_subplot(111)
+    _hist(ax, h.values, log=h.log)
+    _thr_lines(ax, h)
+    ax.set_title(title or (f"{h.metric}" + (f"  ({h.missing} missing)" if h.missing else "")))
+    ax.set_ylabel("images")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    return to_png(fig)
+
+
+def sensitivity_png(sp: SensitivityPlot) -> bytes:
+    """Images a rule rejects as its threshold moves: alone (solid) and with every other rule (dashed)."""
+    n = len(sp.subplots)
+    fig = figure(5.0 * n, 3.2)
+    for j, (key, panels) in enumerate(sp.subplots):
+        ax = fig.add_subplot(1, n, j + 1)
+        for pan in panels:
+            suffix = f" ({pan.dataset})" if sp.several_datasets else ""
+            ax.plot(pan.grid, pan.alone, label=f"{sp.rule} alone{suffix}")
+            ax.plot(pan.grid, pan.total, ls="--", label=f"all rules{suffix}")
+            if pan.active is not None and math.isfinite(pan.active) and pan.active_alone is not None:
+                ax.axvline(pan.active, color="#d62728", lw=1)
+                ax.plot([pan.active], [pan.active_alone], "o", color="#d62728")
+        ax.set_xlabel(f"{key} ({sp.metric})")
+        ax.set_ylabel("images rejected")
+        ax.set_title(sp.rule if not sp.bounds else f"{sp.rule}: {'lower' if j == 0 else 'upper'} bound")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    return to_png(fig)
+
+
+def alignment_pngs(ctx: AuditContext) -> dict[str, bytes]:
+    """``align_scale``, ``align_shift`` histograms and ``align_residual_vs_points`` (name -> PNG)."""
+    al = ctx.alignment
+    out = {}
+    for name in ("scale", "shift"):
+        if name in al:
+            out[f"align_{name}"] = histogram_png(al[name], title=f"alignment {name}")
+    fig = figure(6.0, 3.6)
+    ax = fig.add_subplot(111)
+    pts, res = al["points"], al["residual"]
+    ok = np.isfinite(pts) & np.isfinite(res) & (pts > 0)
+    for m, colour, label in ((al["accepted"], "#4c78a8", "accepted"), (al["rejected"], "#d62728", "rejected")):
+        sel = ok & m
+        if sel.any():
+            ax.scatter(pts[sel], res[sel], s=6, alpha=0.6, color=colour, label=f"{label} ({int(sel.sum())})")
+    if ok.any() and pts[ok].max() / max(pts[ok].min(), 1) > 20:
+        ax.set_xscale("log")
+    ax.set_xlabel("LiDAR points used by the alignment")
+    ax.set_ylabel("mean weighted residual")
+    ax.set_title("residual vs number of LiDAR points")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    out["align_residual_vs_points"] = to_png(fig)
+    return out
+
+
+def example_pngs(ex: Example, max_width: int = THUMB_WIDTH) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """The four overlay panels of an example (image, LiDAR, depth, error) as PNGs, and their legend.
+
+    Raises :class:`labelgen.audit.inspect.InspectError` when a blob cannot be decoded.
+    """
+    from labelgen.audit.inspect import InspectError, render_overlays
+
+    w = int(ex.row["width"])
+    overlays, legend = render_overlays(ex.row, ex.image, dot_radius=max(1, round(1.5 * w / max_width)))
+    out = {}
+    for kind, img in overlays.items():
+        if img.shape[1] > max_width:
+            scale = max_width / img.shape[1]
+            img = cv2.resize(img, (max_width, max(1, round(img.shape[0] * scale))), interpolation=cv2.INTER_AREA)
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
+        if not ok:
+            raise InspectError(f"cannot encode the {kind} overlay of {ex.row.get('image_path')} as PNG")
+        out[kind] = buf.tobytes()
+    return out, legend
