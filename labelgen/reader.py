@@ -485,6 +485,14 @@ class LabelSet:
         """The ``labelgen`` Parquet metadata of a scene's shard (config, model, dataset root...)."""
         return self._shards[self._shard_of(scene)].meta
 
+    def shard_file(self, scene: str) -> Path:
+        """The path of a scene's label shard."""
+        return self._shards[self._shard_of(scene)].path
+
+    def verdict_file(self, scene: str) -> Path:
+        """The path of a scene's verdict table."""
+        return self._shards[self._shard_of(scene)].verdict_path
+
     def _shard_of(self, scene: str) -> int:
         try:
             return self._by_scene[scene]

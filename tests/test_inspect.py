@@ -14,7 +14,10 @@ from conftest import copy_build
 
 from labelgen.audit import inspect as ins
 from labelgen.audit.cli import inspect_cmd
+from labelgen.manifests import store
 from labelgen.manifests.codec import decode_depth_png16
+from labelgen.manifests.manifest import build_manifest, write_manifest
+from labelgen.manifests.shards import read_shard_info
 
 
 @pytest.fixture(scope="module")
@@ -24,9 +27,10 @@ def build(injected_demo_build, tmp_path_factory) -> Path:
 
 
 def _scene_rows(build: Path) -> tuple[str, list[dict]]:
+    """The first scene and its rows: label columns joined with the current verdicts."""
     manifest = json.loads((build / "manifest.json").read_text())
     entry = manifest["shards"][0]
-    return entry["scenes"][0], pq.read_table(build / entry["path"]).to_pylist()
+    return entry["scenes"][0], store.read_scene(build, build / entry["path"]).to_pylist()
 
 
 def _reference_pose(rows: list[dict]) -> np.ndarray:
@@ -113,12 +117,55 @@ def test_cli_inspect_prints_the_verdict_and_writes_overlays_and_ply(build, tmp_p
     )
     assert result.exit_code == 0, result.output
     assert "rejected: rules " + ", ".join(rejected["reasons"]) in result.output
+    assert result.output.count("verdict:") == 1
     assert rejected["image_path"] in result.output
     pngs = sorted(p.name.rsplit("_", 1)[1] for p in save.glob("*.png"))
     assert pngs == ["depth.png", "error.png", "image.png", "lidar.png"]
     lidar = cv2.imread(str(next(save.glob("*_lidar.png"))))
     assert lidar.shape[:2] == (rejected["height"], rejected["width"])
     assert ply.exists() and "points from" in result.output
+
+
+def test_read_rows_joins_the_current_verdicts_and_selects_by_verdict(build):
+    scene, rows = _scene_rows(build)
+    got = ins.read_rows(build, scene)
+    assert got == rows
+    rejected = [r for r in rows if not r["accepted"] and r["error"] is None]
+    assert ins.read_rows(build, scene, verdict="rejected") == rejected
+    assert ins.read_rows(build, scene, verdict="accepted") == [r for r in rows if r["accepted"]]
+    assert ins.first_frame(build, scene, verdict="rejected") == min(r["frame_index"] for r in rejected)
+    slim = ins.read_rows(build, scene, frame=rejected[0]["frame_index"], columns=list(ins.META_COLUMNS))
+    assert all(set(r) == set(ins.META_COLUMNS) and "accepted" in r for r in slim)
+    with pytest.raises(ins.InspectError, match="verdict must be one of accepted, rejected, error"):
+        ins.read_rows(build, scene, verdict="maybe")
+
+
+def test_cli_inspect_shows_a_rejudged_verdict_without_a_new_shard(build, tmp_path):
+    out = copy_build(build, tmp_path / "labels")
+    scene, rows = _scene_rows(out)
+    row = next(r for r in rows if r["accepted"])
+    vpath = out / "verdicts" / ins.find_shard(out, scene).name
+    vrows = pq.read_table(vpath).to_pylist()
+    for v in vrows:
+        if (v["frame_index"], v["camera"]) == (row["frame_index"], row["camera"]):
+            v.update(accepted=False, reasons=["low_overlap"], patterns=["a"])
+    rec = store.read_record(out, scene)
+    errors = [r["error"] is not None for r in rows]  # same row order as the verdict table
+    rec["verdicts"] = store.write_scene_verdicts(out, scene, vrows, errors, read_shard_info(vpath).meta)
+    store.write_record(out, rec)
+    write_manifest(out, build_manifest(out))
+    args = [str(out), "--scene", scene, "--frame", str(row["frame_index"]), "--camera", row["camera"]]
+    result = CliRunner().invoke(inspect_cmd, args)
+    assert result.exit_code == 0, result.output
+    assert "verdict: rejected: rules low_overlap; patterns a" in result.output
+    result = CliRunner().invoke(inspect_cmd, [str(out), "--scene", scene, "--verdict", "rejected"])
+    first = min(
+        r["frame_index"] for r in store.read_scene(out, ins.find_shard(out, scene)).to_pylist() if not r["accepted"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "accepted" not in result.output.replace("verdict: rejected", "") and f"frame_index={first} " in result.output
+    result = CliRunner().invoke(inspect_cmd, [str(out), "--scene", scene, "--verdict", "error"])
+    assert result.exit_code == 2 and "has no error rows" in result.output
 
 
 def test_overlays_paint_lidar_pixels_and_error_is_zero_where_depth_equals_lidar():

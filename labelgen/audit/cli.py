@@ -75,12 +75,19 @@ def verify(out: str, quiet: bool) -> None:
 Examples:
   labelgen inspect /labels/mini --scene scene-0061 --frame 3 --camera CAM_FRONT --save /tmp/look
   labelgen inspect /labels/mini --scene scene-0061 --frame 3 --ply /tmp/frame3.ply [--view]
+  labelgen inspect /labels/mini --scene scene-0061 --verdict rejected --save /tmp/look
 """,
 )
 @click.argument("out", type=click.Path(file_okay=False, exists=True))
 @click.option("--scene", required=True, help="Scene id (as in the shard rows).")
 @click.option("--frame", type=int, default=None, help="Frame index (default: the scene's first frame).")
 @click.option("--camera", default=None, help="Camera name (default: every camera of the frame).")
+@click.option(
+    "--verdict",
+    type=click.Choice(["accepted", "rejected", "error"]),
+    default=None,
+    help="Only rows with this current verdict (without --frame: the first frame that has one).",
+)
 @click.option(
     "--save",
     "save",
@@ -96,22 +103,31 @@ Examples:
 )
 @click.option("--view", is_flag=True, help="Open the points in the open3d viewer (needs labelgen[viz] and a display).")
 def inspect_cmd(
-    out: str, scene: str, frame: int | None, camera: str | None, save: str | None, ply: str | None, view: bool
+    out: str,
+    scene: str,
+    frame: int | None,
+    camera: str | None,
+    verdict: str | None,
+    save: str | None,
+    ply: str | None,
+    view: bool,
 ) -> None:
-    """Print a row's metadata and verdict, write its overlays, export the frame as a point cloud."""
+    """Print a row's metadata and current verdict, write its overlays, export the frame as a point cloud."""
     from labelgen.audit import inspect as ins
-    from labelgen.manifests.shards import read_shard_info
 
-    path = ins.find_shard(out, scene)
-    root = read_shard_info(path).meta.get("root")
+    labels = ins.open_scene(out, scene)
+    path = labels.shard_file(scene)
+    root = labels.shard_meta(scene).get("root")
     if frame is None:
-        frame = ins._first_frame(path)
-    rows = ins.read_rows(path, frame=frame, camera=camera)
+        frame = ins.first_frame(labels, scene, verdict=verdict)
+    # Blobs are read only when overlays are written (describing a row needs none).
+    columns = None if save else list(ins.META_COLUMNS)
+    rows = ins.read_rows(labels, scene, frame=frame, camera=camera, columns=columns, verdict=verdict)
     if not rows:
-        what = f"frame {frame}" + (f" camera {camera!r}" if camera else "")
-        cams = sorted({r["camera"] for r in ins.read_rows(path, frame=frame, columns=["camera"])})
+        what = (f"{verdict} row in " if verdict else "") + f"frame {frame}" + (f" camera {camera!r}" if camera else "")
+        cams = sorted({r["camera"] for r in ins.read_rows(labels, scene, frame=frame, columns=["camera"])})
         raise ins.InspectError(
-            f"{path}: scene {scene!r} has no {what}; frames: {ins._frames(path)}"
+            f"{path}: scene {scene!r} has no {what}; frames: {ins.frames_of(labels, scene)}"
             + (f"; cameras of frame {frame}: {', '.join(cams)}" if cams else "")
         )
     for row in rows:
@@ -125,7 +141,7 @@ def inspect_cmd(
             paths = ins.save_overlays(overlays, save, stem)
             click.echo("  overlays: " + ", ".join(str(p) for p in paths.values()))
     if ply or view:
-        pts = ins.frame_points(out, scene, frame, root)
+        pts = ins.frame_points(labels, scene, frame, root)
         if ply:
             backend = ins.write_ply(ply, pts.xyz, pts.rgb)
             click.echo(f"ply: {ply} ({pts.xyz.shape[0]} points from {len(pts.cameras)} cameras, {backend})")

@@ -1,8 +1,14 @@
 """``labelgen inspect``: one row's metadata and verdict, overlay images, and PLY export of a frame.
 
-Public: :func:`find_shard`, :func:`read_rows`, :func:`row_image`, :func:`render_overlays`,
-:func:`describe_row`, :func:`frame_points`, :func:`write_ply`, :func:`read_ply`, :func:`view_points`,
-:func:`open3d_available`, :class:`InspectError`, :class:`FramePoints`, ``OVERLAY_KINDS``.
+Public: :func:`open_scene`, :func:`find_shard`, :func:`read_rows`, :func:`first_frame`,
+:func:`row_image`, :func:`render_overlays`, :func:`describe_row`, :func:`frame_points`,
+:func:`write_ply`, :func:`read_ply`, :func:`view_points`, :func:`open3d_available`,
+:class:`InspectError`, :class:`FramePoints`, ``OVERLAY_KINDS``, ``VERDICTS``.
+
+Rows are read through :class:`labelgen.reader.LabelSet` opened on the one scene: label columns
+from its shard joined with its current verdict table, so the verdict shown (and the
+``accepted``/``rejected``/``error`` selection) is the build's current one, and blobs are read
+only for the rows shown (one row group's column chunk at a time).
 
 Overlays (all (H, W, 3) uint8 RGB at the image's resolution):
 
@@ -13,10 +19,11 @@ Overlays (all (H, W, 3) uint8 RGB at the image's resolution):
   (0 = dark blue ... >= ``ERROR_CAP`` = yellow; magenta where LiDAR has no label under it).
 
 PLY export: every labelled pixel of every camera of a frame, unprojected at its pixel centre with
-``labelgen.geometry.unproject_depth`` (same distortion model as the projection), moved to the ego
-frame of the scene's first frame (its keyframe ego pose ``frame_T_world_ego``, or for older shards
-the earliest camera pose of the lowest frame index), coloured by the image. Points are written camera by camera in shard row order and, within a camera, in
-row-major pixel order, so a consumer can split them back per camera with
+``labelgen.geometry.unproject_depth`` (same distortion model as the projection), moved to the
+reference frame of :meth:`labelgen.reader.LabelSet.reference_pose` (the ego frame of the scene's
+first frame: its keyframe ego pose ``frame_T_world_ego``, or where a shard lacks it the pose of the
+frame's first camera row), coloured by the image. Points are written camera by camera in shard row
+order and, within a camera, in row-major pixel order, so a consumer can split them back per camera with
 :attr:`FramePoints.counts`. The PLY is written with open3d when it is installed (``labelgen[viz]``)
 and by a small numpy writer otherwise; both write binary little-endian ``double x y z`` and
 ``uchar red green blue``.
@@ -31,22 +38,25 @@ from typing import Any
 
 import cv2
 import numpy as np
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from labelgen.errors import LabelgenError
 from labelgen.geometry import inv_T, unproject_depth
 from labelgen.manifests.codec import CodecError, decode_depth_png16
-from labelgen.manifests.schema import METRIC_COLUMNS
-from labelgen.manifests.shards import read_shard_info, shard_path
+from labelgen.manifests.schema import BLOB_COLUMNS, COLUMNS, METRIC_COLUMNS
+from labelgen.manifests.shards import shard_path
+from labelgen.reader import LabelSet, ReaderError
 
 __all__ = [
     "InspectError",
     "FramePoints",
     "OVERLAY_KINDS",
     "ERROR_CAP",
+    "VERDICTS",
+    "META_COLUMNS",
+    "open_scene",
     "find_shard",
     "read_rows",
+    "first_frame",
     "row_image",
     "render_overlays",
     "describe_row",
@@ -58,6 +68,10 @@ __all__ = [
 ]
 
 OVERLAY_KINDS = ("image", "lidar", "depth", "error")
+# Row selections by verdict: accepted; rejected (no error); error (the sample could not be processed).
+VERDICTS = ("accepted", "rejected", "error")
+# Every column but the blobs: what describing a row needs.
+META_COLUMNS = tuple(c for c in COLUMNS if c not in BLOB_COLUMNS)
 ERROR_CAP = 0.5  # relative error at which the error overlay saturates
 VIZ_HINT = (
     "install the optional viewer with `pip install 'labelgen[viz]'` (open3d; on Linux it also needs the system "
@@ -72,56 +86,113 @@ class InspectError(LabelgenError, ValueError):
 # --- reading rows --------------------------------------------------------------------------------
 
 
-def find_shard(out: Path | str, scene: str) -> Path:
-    """The shard holding ``scene``: from the manifest when it names one, else ``OUT/shards/<scene>.parquet``."""
+def open_scene(out: Path | str | LabelSet, scene: str) -> LabelSet:
+    """The build ``out`` opened on ``scene`` only (its shard and verdict table); an unknown scene
+    or an unreadable build is an :class:`InspectError` naming the scenes there are."""
+    if isinstance(out, LabelSet):
+        if scene not in out.scenes():
+            raise InspectError(f"scene {scene!r} is not in the build {out.out}; scenes: {_hint(out.scenes())}")
+        return out
     out = Path(out)
+    try:
+        return LabelSet(out, scenes=[scene])
+    except ReaderError as exc:
+        if f"no scene {scene!r}" not in str(exc):
+            raise InspectError(str(exc)) from None
     try:
         manifest = json.loads((out / "manifest.json").read_text())
     except (OSError, ValueError):
         manifest = {}
-    for entry in manifest.get("shards") or []:
-        if scene in (entry.get("scenes") or []):
-            path = out / entry["path"]
-            if path.is_file():
-                return path
-    path = shard_path(out, scene)
-    if path.is_file():
-        return path
     known = sorted(
         s for entry in manifest.get("shards") or [] for s in (entry.get("scenes") or []) if isinstance(s, str)
-    ) or sorted(p.stem for p in (out / "shards").glob("*.parquet"))
-    hint = ", ".join(known[:10]) + (" ..." if len(known) > 10 else "")
-    raise InspectError(f"scene {scene!r} is not in the build {out} (no {path}); scenes: {hint or 'none'}")
+    )
+    raise InspectError(
+        f"scene {scene!r} is not in the build {out} (no {shard_path(out, scene)}); scenes: {_hint(known)}"
+    )
+
+
+def _hint(names: list[str]) -> str:
+    return (", ".join(names[:10]) + (" ..." if len(names) > 10 else "")) or "none"
+
+
+def find_shard(out: Path | str, scene: str) -> Path:
+    """The label shard of ``scene`` (as the manifest lists it)."""
+    labels = open_scene(out, scene)
+    return labels.shard_file(scene)
+
+
+def _verdict_ok(row: Any, verdict: str | None) -> bool:
+    if verdict is None:
+        return True
+    if verdict == "error":
+        return row["error"] is not None
+    if verdict == "rejected":
+        return not row["accepted"] and row["error"] is None
+    return bool(row["accepted"])
+
+
+def _check_verdict(verdict: str | None) -> None:
+    if verdict is not None and verdict not in VERDICTS:
+        raise InspectError(f"verdict must be one of {', '.join(VERDICTS)}, not {verdict!r}")
 
 
 def read_rows(
-    path: Path | str, frame: int | None = None, camera: str | None = None, columns: list[str] | None = None
+    out: Path | str | LabelSet,
+    scene: str,
+    frame: int | None = None,
+    camera: str | None = None,
+    columns: list[str] | None = None,
+    verdict: str | None = None,
 ) -> list[dict[str, Any]]:
-    """Rows of one shard, optionally only one frame and/or camera, in shard order.
+    """Rows of one scene (label columns joined with the current verdicts), optionally only one
+    frame, camera and/or ``verdict`` (``accepted``, ``rejected`` or ``error``), in shard order.
 
-    Only the requested ``columns`` are read (all when None); columns the shard lacks (older
-    builds) come back as None.
+    Only the requested ``columns`` are read (all when None): blobs of the selected rows only.
     """
-    pf = pq.ParquetFile(path)
-    names = pf.schema_arrow.names
-    want = list(names) if columns is None else [c for c in columns if c in names]
-    # The filter columns are read too (cheap: small scalar columns), the rest only for matching rows.
-    filt_cols = [c for c in ("frame_index", "camera") if c in names]
-    table = pq.read_table(path, columns=sorted(set(want) | set(filt_cols), key=names.index))
-    mask = None
+    _check_verdict(verdict)
+    labels = open_scene(out, scene)
+    want = list(COLUMNS) if columns is None else list(columns)
+    unknown = [c for c in want if c not in COLUMNS]
+    if unknown:
+        raise InspectError(f"unknown column(s) {', '.join(unknown)}; columns: {', '.join(COLUMNS)}")
+    preds: dict[str, Any] = {}
     if frame is not None:
-        mask = pc.equal(table.column("frame_index"), frame)
+        preds["frame_index"] = int(frame)
     if camera is not None:
-        m = pc.equal(table.column("camera"), camera)
-        mask = m if mask is None else pc.and_(mask, m)
-    if mask is not None:
-        table = table.filter(mask)
-    rows = table.select(want).to_pylist()
-    if columns is not None:
-        for row in rows:
-            for c in columns:
-                row.setdefault(c, None)
-    return rows
+        preds["camera"] = camera
+    if verdict is not None and verdict != "error":
+        preds["accepted"] = verdict == "accepted"
+    try:
+        return [{c: row[c] for c in want} for row in labels.rows(scene, **preds) if _verdict_ok(row, verdict)]
+    except ReaderError as exc:
+        raise InspectError(str(exc)) from None
+
+
+def _scene_rows(labels: LabelSet, scene: str) -> list[dict[str, Any]]:
+    """frame_index, camera, accepted and error of every row of the scene (no blob is read)."""
+    try:
+        table = labels.scene_table(scene).select(["frame_index", "camera", "accepted", "error"])
+    except ReaderError as exc:
+        raise InspectError(str(exc)) from None
+    return table.to_pylist()
+
+
+def first_frame(out: Path | str | LabelSet, scene: str, verdict: str | None = None) -> int:
+    """The scene's first frame (the lowest frame index), or the first one holding a ``verdict`` row."""
+    _check_verdict(verdict)
+    labels = open_scene(out, scene)
+    rows = _scene_rows(labels, scene)
+    frames = [r["frame_index"] for r in rows if _verdict_ok(r, verdict)]
+    if not frames:
+        what = f"{verdict} rows" if verdict else "rows"
+        raise InspectError(f"{labels.out}: scene {scene!r} has no {what}")
+    return int(min(frames))
+
+
+def frames_of(out: Path | str | LabelSet, scene: str) -> str:
+    """The scene's frame indices, for messages (the first 20)."""
+    fi = sorted({r["frame_index"] for r in _scene_rows(open_scene(out, scene), scene)})
+    return ", ".join(str(int(f)) for f in fi[:20]) + (" ..." if len(fi) > 20 else "")
 
 
 def row_image(row: dict[str, Any], root: str | Path | None) -> tuple[np.ndarray | None, str | None]:
@@ -309,46 +380,31 @@ def _mat(values: Any, n: int, what: str) -> np.ndarray:
     return np.asarray(values, dtype=np.float64).reshape(n, n)
 
 
-def scene_reference_pose(path: Path | str) -> np.ndarray:
-    """``T_world_ego`` of the scene's first frame (the lowest frame index).
-
-    That is the frame's keyframe ego pose (``frame_T_world_ego``) where the shard has it, else
-    the pose of the frame's earliest camera (older shards).
-    """
-    names = pq.ParquetFile(path).schema_arrow.names
-    cols = ["frame_index", "timestamp_us", "T_world_ego"] + (
-        ["frame_T_world_ego"] if "frame_T_world_ego" in names else []
-    )
-    table = pq.read_table(path, columns=cols)
-    if table.num_rows == 0:
-        raise InspectError(f"{path}: the shard has no rows")
-    fi = table.column("frame_index").to_numpy(zero_copy_only=False)
-    ts = table.column("timestamp_us").to_numpy(zero_copy_only=False)
-    k = int(np.lexsort((ts, fi))[0])
-    if "frame_T_world_ego" in cols and table.column("frame_T_world_ego")[k].is_valid:
-        return _mat(table.column("frame_T_world_ego")[k].as_py(), 4, f"{path} row {k} frame_T_world_ego")
-    return _mat(table.column("T_world_ego")[k].as_py(), 4, f"{path} row {k} T_world_ego")
-
-
-def frame_points(out: Path | str, scene: str, frame: int | None = None, root: str | Path | None = None) -> FramePoints:
+def frame_points(
+    out: Path | str | LabelSet, scene: str, frame: int | None = None, root: str | Path | None = None
+) -> FramePoints:
     """All labelled pixels of one frame (all cameras) as coloured points; see the module docstring.
 
     ``frame`` defaults to the scene's first frame. Pixels are coloured by the image when it can be
     read (embedded or under the dataset root), otherwise grey.
     """
-    path = find_shard(out, scene)
+    labels = open_scene(out, scene)
     if root is None:
-        root = read_shard_info(path).meta.get("root")
+        root = labels.shard_meta(scene).get("root")
     if frame is None:
-        frame = _first_frame(path)
+        frame = first_frame(labels, scene)
     cols = ["scene", "frame_index", "camera", "width", "height", "K", "distortion", "T_ego_cam", "T_world_ego"]
-    rows = read_rows(path, frame=frame, columns=[*cols, "depth", "image_path", "image"])
+    rows = read_rows(labels, scene, frame=frame, columns=[*cols, "depth", "image_path", "image"])
+    where = labels.shard_file(scene)
     if not rows:
-        raise InspectError(f"{path}: scene {scene!r} has no frame {frame} (frames: {_frames(path)})")
-    T_ref_world = inv_T(scene_reference_pose(path))
+        raise InspectError(f"{where}: scene {scene!r} has no frame {frame} (frames: {frames_of(labels, scene)})")
+    try:
+        T_ref_world = inv_T(labels.reference_pose(scene))
+    except ReaderError as exc:
+        raise InspectError(str(exc)) from None
     xyz_parts, rgb_parts, cameras, counts = [], [], [], []
     for row in rows:
-        what = f"{path.name} frame {frame} camera {row['camera']}"
+        what = f"{where.name} frame {frame} camera {row['camera']}"
         depth = _decode(row.get("depth"), f"depth of {what}")
         if depth is None:  # rejected-as-degenerate or failed rows carry no dense label
             continue
@@ -372,18 +428,6 @@ def frame_points(out: Path | str, scene: str, frame: int | None = None, root: st
     xyz = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3))
     rgb = np.concatenate(rgb_parts) if rgb_parts else np.zeros((0, 3), np.uint8)
     return FramePoints(xyz=xyz, rgb=rgb, cameras=cameras, counts=counts, T_world_ref=inv_T(T_ref_world))
-
-
-def _first_frame(path: Path) -> int:
-    fi = pq.read_table(path, columns=["frame_index"]).column("frame_index").to_numpy(zero_copy_only=False)
-    if fi.size == 0:
-        raise InspectError(f"{path}: the shard has no rows")
-    return int(fi.min())
-
-
-def _frames(path: Path) -> str:
-    fi = np.unique(pq.read_table(path, columns=["frame_index"]).column("frame_index").to_numpy(zero_copy_only=False))
-    return ", ".join(str(int(f)) for f in fi[:20]) + (" ..." if fi.size > 20 else "")
 
 
 def open3d_available() -> bool:
