@@ -241,10 +241,11 @@ def test_no_module_imports_a_higher_layer():
         )
     for module in module_files():
         parent = module.rpartition(".")[0]
-        if parent and (level_of(parent) or 0) > (level_of(module) or 0):
+        lp, lm = level_of(parent), level_of(module)
+        if parent and lp is not None and lm is not None and lp > lm:
             problems.append(
-                f"  package {_short(parent)} (level {level_of(parent)}) sits above its module {_short(module)} "
-                f"(level {level_of(module)}); importing the module runs the package"
+                f"  package {_short(parent)} (level {lp}) sits above its module {_short(module)} (level {lm}); "
+                "importing the module runs the package"
             )
     assert not problems, "upward imports (a module may import only its own level or below):\n" + "\n".join(
         sorted(set(problems))
