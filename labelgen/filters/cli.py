@@ -3,7 +3,7 @@
 Public: :data:`calibrate` (click command).
 
 User errors are :class:`labelgen.errors.LabelgenError` subclasses; the ``labelgen`` group prints
-them as one line (exit status 2).
+them as one line (exit status 2), and so does the command invoked on its own (``LabelgenCommand``).
 """
 
 from __future__ import annotations
@@ -12,17 +12,20 @@ from pathlib import Path
 
 import click
 
+from labelgen.cli_errors import LabelgenCommand
+
 __all__ = ["calibrate"]
 
 
 @click.command(
+    cls=LabelgenCommand,
     epilog="""\b
 Examples:
   labelgen calibrate /labels/nuscenes                      # what each rule rejects now
   labelgen calibrate /labels/nuscenes --drop abs_rel=5% --drop scale=2% --out calibrated.toml
   labelgen calibrate /labels/nuscenes --drop all=3%        # every metric
   labelgen build --out /labels/nuscenes --config calibrated.toml --refilter
-"""
+""",
 )
 @click.argument("out", type=click.Path(file_okay=False, exists=True))
 @click.option(
