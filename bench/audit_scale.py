@@ -2,28 +2,27 @@
 
 Usage: .venv/bin/python bench/audit_scale.py [--rows 10000] [--rows-per-shard 120] [--work /tmp/audit-scale]
 
-The demo build (synthetic world, sim model) is labelled once; its rows are then replicated into
-new shards with new scene ids (metrics jittered by ~1% so histograms are not spikes; verdicts,
-depth blobs and images unchanged), and the manifest is rebuilt from the shards. Prints a table of
-the wall time of ``labelgen audit`` (with and without example images) and ``labelgen verify``.
+The demo build (synthetic world, sim model) is labelled once; its rows (label columns joined with
+their verdicts) are then replicated into new scenes with new ids (metrics jittered by ~1% so
+histograms are not spikes; verdicts, depth blobs and images unchanged), each written as the build
+writes a scene (``labelgen.manifests.store.write_scene``: label shard, verdict table, record), and
+the manifest is built from the records. Prints a table of the wall time of ``labelgen audit`` (with
+and without example images) and ``labelgen verify``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 
 def demo_build(work: Path) -> Path:
+    from labelgen.build import BuildRequest, run_build
     from labelgen.config import load_config
-    from labelgen.executors import BuildRequest, run_build
     from labelgen.synthetic import generate_world
 
     out = work / "demo" / "labels"
@@ -39,39 +38,43 @@ def demo_build(work: Path) -> Path:
 
 
 def replicate(src: Path, dst: Path, rows: int, rows_per_shard: int, seed: int = 0) -> tuple[int, int, int]:
+    from labelgen.manifests import store
     from labelgen.manifests.manifest import build_manifest, write_manifest
-    from labelgen.manifests.shards import META_KEY
+    from labelgen.manifests.shards import read_shard_info, shard_path, verdict_path
 
     rng = np.random.default_rng(seed)
     if dst.exists():
         shutil.rmtree(dst)
-    (dst / "shards").mkdir(parents=True)
-    tables = [
-        (pq.read_table(p), pq.ParquetFile(p).schema_arrow.metadata) for p in sorted((src / "shards").glob("*.parquet"))
+    base = store.read_build(src).to_pylist()  # label columns + the current verdicts
+    first = base[0]["scene"]
+    label_meta = read_shard_info(shard_path(src, first)).meta
+    verdict_meta = read_shard_info(verdict_path(src, first)).meta
+    # Each replica scene holds the demo's frames one after the other (renumbered), so its keys
+    # (scene, frame_index, camera) stay unique as in a real build.
+    frames = {k: j for j, k in enumerate(dict.fromkeys((r["scene"], r["frame_index"]) for r in base))}
+    block = [
+        {**row, "frame_index": (i // len(base)) * len(frames) + frames[(row["scene"], row["frame_index"])]}
+        for i, row in enumerate((base * -(-rows_per_shard // len(base)))[:rows_per_shard])
     ]
-    base = pa.concat_tables([t for t, _ in tables])
-    meta = json.loads(tables[0][1][META_KEY])
-    reps = -(-rows_per_shard // base.num_rows)
-    block = pa.concat_tables([base] * reps).slice(0, rows_per_shard)
+    jittered = ("overlap", "abs_rel", "delta1", "uv_spread", "sharpness", "residual")
     n_shards = -(-rows // rows_per_shard)
     total = 0
     for k in range(n_shards):
         scene = f"replica-{k:05d}"
-        t = block.set_column(block.schema.get_field_index("scene"), "scene", pa.array([scene] * block.num_rows))
-        for name in ("overlap", "abs_rel", "delta1", "uv_spread", "sharpness", "residual"):
-            v = t.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
-            jitter = v * np.exp(rng.normal(0, 0.01, v.size))
-            if name == "overlap":
-                jitter = np.minimum(jitter, 100.0)
-            t = t.set_column(t.schema.get_field_index(name), name, pa.array(jitter, mask=~np.isfinite(v)))
-        m = dict(meta, scene=scene)
-        t = t.replace_schema_metadata({META_KEY: json.dumps(m, sort_keys=True).encode()})
-        pq.write_table(t, dst / "shards" / f"{scene}.parquet", compression="zstd", row_group_size=24)
-        total += t.num_rows
-    manifest = build_manifest(dst)
-    manifest["thresholds"] = json.loads((src / "manifest.json").read_text()).get("thresholds")
-    write_manifest(dst, manifest)
+        out_rows = []
+        for row in block:
+            new = {**row, "scene": scene}
+            for name in jittered:
+                v = row[name]
+                if v is not None and np.isfinite(v):
+                    v = float(v * np.exp(rng.normal(0, 0.01)))
+                    new[name] = min(v, 100.0) if name == "overlap" else v
+            out_rows.append(new)
+        rec = store.write_scene(dst, scene, out_rows, label_meta, verdict_meta, row_group_rows=24)
+        total += rec["shard"]["rows"]
+    write_manifest(dst, build_manifest(dst))
     size = sum(p.stat().st_size for p in (dst / "shards").glob("*.parquet"))
+    size += sum(p.stat().st_size for p in (dst / "verdicts").glob("*.parquet"))
     return total, n_shards, size
 
 

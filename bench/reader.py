@@ -23,8 +23,8 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
+from labelgen.build import BuildRequest, run_build
 from labelgen.config import load_config
-from labelgen.executors import BuildRequest, run_build
 from labelgen.torch import Clips
 
 
