@@ -29,7 +29,7 @@ from labelgen.errors import LabelgenError
 from labelgen.filters.rules import thresholds_for
 from labelgen.manifests.manifest import build_manifest, write_manifest
 from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporaries, file_sha256
-from labelgen.manifests.store import file_matches, read_record, write_record
+from labelgen.manifests.store import file_matches, read_record, write_failure, write_record
 from labelgen.rejudge import rejudge_scene, rules_identity
 from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, verdict_meta
 from labelgen.types import Scene
@@ -188,6 +188,7 @@ def run_build(
     for sub in ("shards", "verdicts", "records"):
         (out / sub).mkdir(parents=True, exist_ok=True)
         clean_stale_temporaries(out / sub)
+    clean_stale_temporaries(out)
     atomic_write_bytes(out / "config.toml", dump_toml(req.config.to_dict()).encode())
 
     plan = plan_build(req, scenes, label_sha, label_meta)
@@ -226,8 +227,16 @@ def run_build(
             results.extend(run_scenes_local(req, jobs, bar))
     finally:
         bar.close()
+        for sub in ("shards", "verdicts", "records", "."):  # what dead workers of this host left behind
+            clean_stale_temporaries(out / sub)
 
-    manifest = build_manifest(out)
+    for r in results:  # every executor's failures are recorded durably (the manifest reads records)
+        if r.status == "failed":
+            rec = read_record(out, r.scene)
+            if rec is None or rec.get("status") != "failed" or rec.get("error") != r.message:
+                write_failure(out, r.scene, r.message or "failed", label_sha, attempts=r.attempts)
+    retried = [{"scene": r.scene, "attempts": r.attempts} for r in results if r.attempts > 1]
+    manifest = build_manifest(out, extra={"retried_scenes": retried} if retried else None)
     manifest["labelgen_version"] = __version__
     write_manifest(out, manifest)
     order = {s.id: i for i, s in enumerate(scenes)}

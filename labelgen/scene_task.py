@@ -196,7 +196,8 @@ def build_scene_task(req: BuildRequest, job: SceneJob, progress: Any = None) -> 
             judge=lambda cols: judge_columns(cols, job.thresholds),
             row_group_rows=req.config.output.row_group_rows,
         )
-    except Exception as exc:  # noqa: BLE001 - a failing scene is reported, the build goes on
+    except (Exception, SystemExit) as exc:  # noqa: BLE001 - a failing scene is reported, the build goes on
+        # SystemExit too: sys.exit() in adapter or model code must not end a worker or the build.
         message = f"{type(exc).__name__}: {exc}"
         try:
             write_failure(Path(req.out), scene.id, message, job.label_meta.get("label_sha256"))

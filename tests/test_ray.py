@@ -17,8 +17,9 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'labelgen[ray]')")
 
+from labelgen.build import BuildRequest, run_build  # noqa: E402
 from labelgen.depth.base import DepthOutput  # noqa: E402
-from labelgen.executors import BuildRequest, open_adapter, run_build  # noqa: E402
+from labelgen.scene_task import open_adapter  # noqa: E402
 
 TESTS = Path(__file__).resolve().parent
 MODEL = "python:test_ray:make_model"
@@ -179,7 +180,10 @@ def test_rerun_after_an_interrupted_ray_build_only_builds_missing_scenes(ray_clu
     # A driver killed mid-build leaves some shards missing and a temporary behind.
     victim = sorted((out / "shards").glob("*.parquet"))[1]
     victim.unlink()
-    (out / "shards" / f".{victim.name}.tmp-99999").write_bytes(b"partial")
+    from labelgen.manifests.shards import _WRITER
+
+    dead_writer = _WRITER.rpartition("-")[0] + "-99999"  # this host, a process that is gone
+    (out / "shards" / f".{victim.name}.tmp-{dead_writer}-0badf00d").write_bytes(b"partial")
     mtimes = {p.name: p.stat().st_mtime_ns for p in (out / "shards").glob("*.parquet")}
     again = run_build(request(world, out), executor="ray", show_progress=False, executor_options={"num_actors": 2})
     assert again.ok

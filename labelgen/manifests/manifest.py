@@ -127,7 +127,7 @@ def build_manifest(out: Path, extra: dict[str, Any] | None = None) -> dict[str, 
 def write_manifest(out: Path, manifest: dict[str, Any]) -> Path:
     """Write ``OUT/manifest.json`` atomically (temporary, fsync, rename)."""
     path = Path(out) / MANIFEST_NAME
-    atomic_write_bytes(path, (json.dumps(manifest, indent=2, sort_keys=False) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(manifest, indent=2, sort_keys=False) + "\n").encode(), fault="manifest")
     return path
 
 

@@ -34,6 +34,7 @@ import pyarrow.parquet as pq
 
 from labelgen import __version__
 from labelgen.errors import BuildFolderError
+from labelgen.faults import fault_point
 from labelgen.manifests.records import check_row
 from labelgen.manifests.schema import (
     CODEC,
@@ -187,13 +188,16 @@ class _HashingFile:
             self.closed = True
 
 
-def _finish(tmp: Path, path: Path) -> int:
+def _finish(tmp: Path, path: Path, fault: str = "rename") -> int:
+    fault_point(fault)
     os.replace(tmp, path)
     _fsync_dir(path.parent)
     return os.stat(path).st_mtime_ns
 
 
-def write_parquet_atomic(path: Path, schema: pa.Schema, tables: Iterable[pa.Table]) -> WrittenFile:
+def write_parquet_atomic(
+    path: Path, schema: pa.Schema, tables: Iterable[pa.Table], fault: str = "rename"
+) -> WrittenFile:
     """Write ``tables`` (one row group each) to ``path`` via a writer-unique temporary, fsync, rename.
 
     Returns what was written (rows, bytes, sha256 of the bytes as written, mtime). On any exception
@@ -206,15 +210,21 @@ def write_parquet_atomic(path: Path, schema: pa.Schema, tables: Iterable[pa.Tabl
     n = 0
     sink = _HashingFile(tmp)
     try:
+        if fault == "rename":
+            fault_point("shard_temp")
         with pq.ParquetWriter(pa.PythonFile(sink, mode="w"), schema, **PARQUET_OPTIONS) as writer:
             for table in tables:
                 writer.write_table(table.replace_schema_metadata(schema.metadata))
                 n += table.num_rows
+                if fault == "rename":
+                    fault_point("row_group")
             if n == 0:
                 writer.write_table(schema.empty_table())
+        if fault == "rename":
+            fault_point("fsync")
         digest = sink.fsync_close()
         size = sink.size
-        mtime = _finish(tmp, path)
+        mtime = _finish(tmp, path, fault)
     finally:
         sink.close()
         if tmp.exists():
@@ -222,8 +232,9 @@ def write_parquet_atomic(path: Path, schema: pa.Schema, tables: Iterable[pa.Tabl
     return WrittenFile(path=path, rows=n, bytes=size, sha256=digest, mtime_ns=mtime)
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> WrittenFile:
-    """Write ``data`` to ``path`` atomically (writer-unique temporary, fsync, rename, dir fsync)."""
+def atomic_write_bytes(path: Path, data: bytes, fault: str | None = None) -> WrittenFile:
+    """Write ``data`` to ``path`` atomically (writer-unique temporary, fsync, rename, dir fsync).
+    ``fault`` names the fault points ``<fault>_temp`` and ``<fault>_rename`` (crash tests)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_name(path)
@@ -231,8 +242,10 @@ def atomic_write_bytes(path: Path, data: bytes) -> WrittenFile:
         with open(tmp, "wb") as fh:
             fh.write(data)
             fh.flush()
+            if fault:
+                fault_point(f"{fault}_temp")
             os.fsync(fh.fileno())
-        mtime = _finish(tmp, path)
+        mtime = _finish(tmp, path, f"{fault}_rename" if fault else "")
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -287,7 +300,7 @@ def write_verdicts(path: Path, rows: Iterable[dict[str, Any]], meta: dict[str, A
         check_row(row, _VERDICT_ROW_FIELDS, "verdict")
     full_meta = {"schema_version": SCHEMA_VERSION, "labelgen_version": __version__, "kind": "verdicts", **meta}
     schema = _with_meta(verdict_schema(), full_meta)
-    return write_parquet_atomic(path, schema, [_table(rows, schema)] if rows else [])
+    return write_parquet_atomic(path, schema, [_table(rows, schema)] if rows else [], fault="verdicts_rename")
 
 
 def _table(rows: list[dict[str, Any]], schema: pa.Schema) -> pa.Table:

@@ -82,7 +82,7 @@ def record_path(out: Path, scene: str) -> Path:
 def write_record(out: Path, record: dict[str, Any]) -> Path:
     """Write a scene record atomically (``OUT/records/<name>.json``)."""
     path = record_path(out, record["scene"])
-    atomic_write_bytes(path, (json.dumps(record, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(record, indent=1, sort_keys=True) + "\n").encode(), fault="record")
     return path
 
 
