@@ -397,13 +397,38 @@ class SparseDepth:
 
     ``lin``: sorted int64 flat indices ``row * width + col``; ``depth``: float32 metres (> 0).
     This is what projection, z-buffer and see-through removal produce; alignment and metrics need
-    only these pixels, and :meth:`to_dense` makes the (height, width) image (0 = none).
+    only these pixels (:meth:`gather` reads another image there, in the same row-major order as
+    a boolean mask of the dense image would), and :meth:`to_dense` makes the (height, width)
+    image (0 = none), which only the PNG encoder needs.
     """
 
     lin: np.ndarray
     depth: np.ndarray
     width: int
     height: int
+
+    @classmethod
+    def from_dense(cls, depth: np.ndarray) -> SparseDepth:
+        """The occupied (``> 0``) pixels of a (height, width) depth image, in row-major order."""
+        dense = np.asarray(depth)
+        if dense.ndim != 2:
+            raise ValueError(f"expected an (H, W) depth image, got shape {dense.shape}")
+        flat = dense.reshape(-1)
+        lin = np.flatnonzero(flat > 0)
+        return cls(
+            lin=lin,
+            depth=np.take(flat, lin).astype(np.float32, copy=False),
+            width=dense.shape[1],
+            height=dense.shape[0],
+        )
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(height, width)`` of the image the pixels belong to."""
+        return (self.height, self.width)
+
+    def __len__(self) -> int:
+        return int(self.lin.size)
 
     @property
     def rows(self) -> np.ndarray:
@@ -412,6 +437,13 @@ class SparseDepth:
     @property
     def cols(self) -> np.ndarray:
         return self.lin % self.width
+
+    def gather(self, image: np.ndarray) -> np.ndarray:
+        """Values of a (height, width) image at the occupied pixels, in the order of ``lin``."""
+        image = np.asarray(image)
+        if image.shape[:2] != (self.height, self.width):
+            raise ValueError(f"image has shape {image.shape}, expected ({self.height}, {self.width})")
+        return np.take(image.reshape(self.width * self.height, *image.shape[2:]), self.lin, axis=0)
 
     def to_dense(self) -> np.ndarray:
         flat = np.zeros(self.width * self.height, dtype=np.float32)

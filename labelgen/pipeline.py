@@ -1,10 +1,18 @@
 """One scene through the whole chain: adapter -> projection -> model -> alignment -> filter -> rows.
 
-Public: :func:`process_scene`, :func:`label_image`, :class:`PendingImage`.
+Public: :func:`process_scene`, :func:`iter_scene_rows`, :func:`label_image`, :class:`PendingImage`,
+:class:`SceneSettings`, :func:`decode_image`, :func:`align_depth`.
 
 Every failure of one image (unreadable JPEG, broken LiDAR file, bad model output) becomes a row
 with ``error`` set to a message naming the file; the rest of the scene is labelled. Only a
 failure to enumerate the scene's frames fails the scene.
+
+The LiDAR of an image stays sparse from the projection kernel on (a
+:class:`~labelgen.geometry.SparseDepth`: ~0.3 % of a nuScenes image): alignment gathers the model
+depth at those pixels and the LiDAR metrics read only them. The dense LiDAR image is made once,
+for its PNG. The model is called through :func:`labelgen.depth.base.predict_checked` (batching,
+retries, output validation); what the config decides is resolved once per scene
+(:class:`SceneSettings`).
 """
 
 from __future__ import annotations
@@ -24,14 +32,22 @@ import numpy as np
 from labelgen import align
 from labelgen.adapters import Adapter
 from labelgen.config import Config
-from labelgen.depth.base import DepthInput, DepthModel, DepthModelError, DepthOutput, validate_output
+from labelgen.depth.base import DepthInput, DepthModel, DepthModelError, DepthOutput, batch_key, predict_checked
 from labelgen.filters.metrics import compute_metrics
-from labelgen.geometry import lidar_depth_image, sparse_depth_from_pixels
+from labelgen.geometry import ProjectionParams, SparseDepth, lidar_depth_sparse, sparse_depth_from_pixels
 from labelgen.manifests.codec import encode_depth_png16
 from labelgen.manifests.records import Alignment, ImageGeometry, ImageIdentity, ImageRecord, Metrics
 from labelgen.types import Camera, Frame, Scene
 
-__all__ = ["process_scene", "label_image", "PendingImage", "decode_image", "align_depth"]
+__all__ = [
+    "process_scene",
+    "iter_scene_rows",
+    "label_image",
+    "PendingImage",
+    "SceneSettings",
+    "decode_image",
+    "align_depth",
+]
 
 ProgressFn = Callable[[int], None]
 _RELEASED: Any = object()
@@ -52,14 +68,46 @@ def _finish_threads() -> int:
     return max(1, min(4, (os.cpu_count() or 2) - 1))
 
 
+@dataclass(frozen=True)
+class SceneSettings:
+    """What the config decides for every image of a scene, resolved once per scene."""
+
+    projection: ProjectionParams
+    align_method: str
+    align_trunc: float | None
+    align_min_points: int
+    embed_images: bool
+
+    @classmethod
+    def from_config(cls, cfg: Config | SceneSettings) -> SceneSettings:
+        if isinstance(cfg, SceneSettings):
+            return cfg
+        return cls(
+            projection=cfg.projection.params(),
+            align_method=cfg.align.method,
+            align_trunc=cfg.align.trunc or None,
+            align_min_points=cfg.align.min_points,
+            embed_images=bool(cfg.output.embed_images),
+        )
+
+
 @dataclass
 class PendingImage:
     """An image whose inputs are ready and that waits for the model."""
 
     record: ImageRecord
     image: np.ndarray  # (H, W, 3) uint8 RGB
-    lidar_depth: np.ndarray  # (H, W) float32, 0 = none
+    lidar: SparseDepth  # the LiDAR pixels (row-major flat indices + float32 depths)
     camera: Camera
+
+    def model_input(self) -> DepthInput:
+        return DepthInput(image=self.image, K=np.asarray(self.camera.K), image_path=self.camera.image_path)
+
+    @property
+    def lidar_depth(self) -> np.ndarray:
+        """The dense (H, W) float32 LiDAR image (0 = none), made on each access; the pipeline itself
+        uses :attr:`lidar` (the dense image is made once, for the PNG)."""
+        return self.lidar.to_dense()
 
 
 def decode_image(data: bytes, camera: Camera) -> np.ndarray:
@@ -102,49 +150,78 @@ def _frame_pose(frame: Frame) -> Any:
     return pose if pose is not None else frame.meta.get("T_world_ego")
 
 
-def align_depth(model_depth: np.ndarray, mask: np.ndarray, lidar_depth: np.ndarray, cfg: Config):
-    """Fit the model depth to the LiDAR on pixels where both exist; returns (AlignResult, selector)."""
-    sel = (lidar_depth > 0) & mask & np.isfinite(model_depth)
-    d = model_depth[sel]
-    lid = lidar_depth[sel]
-    method = cfg.align.method
+def align_depth(
+    model_depth: np.ndarray, mask: np.ndarray, lidar: SparseDepth | np.ndarray, cfg: Config | SceneSettings
+) -> tuple[align.AlignResult, np.ndarray]:
+    """Fit the model depth to the LiDAR on pixels where both exist.
+
+    ``lidar``: the LiDAR pixels (or a dense (H, W) LiDAR image, 0 = none). The model depth and mask
+    are gathered at the LiDAR pixels only, in row-major order (the order a dense boolean
+    selector gives, so the fit is the same). Returns ``(AlignResult, used)`` with ``used`` the
+    flat indices (``row * W + col``) of the pixels the fit used.
+    """
+    settings = SceneSettings.from_config(cfg)
+    if not isinstance(lidar, SparseDepth):
+        lidar = SparseDepth.from_dense(lidar)
+    d_px = lidar.gather(model_depth)
+    keep = lidar.gather(np.asarray(mask, dtype=bool))
+    keep &= np.isfinite(d_px)
+    d = d_px[keep]
+    lid = lidar.depth[keep]
+    method = settings.align_method
     if method == "roe":
-        res = align.roe(d, lid, trunc=cfg.align.trunc or None, min_points=cfg.align.min_points)
+        res = align.roe(d, lid, trunc=settings.align_trunc, min_points=settings.align_min_points)
     elif method == "scale_only":
         res = align.scale_only(d, lid)
     else:
         res = align.least_squares(d, lid)
-    return res, sel
+    return res, lidar.lin[keep]
 
 
-def label_image(pending: PendingImage, output: DepthOutput | DepthModelError, cfg: Config) -> ImageRecord:
-    """Finish one image: validate the model output, align, measure, encode. Returns its record
-    (verdicts are decided per scene from the metrics, by the same code that re-judges)."""
+def label_image(
+    pending: PendingImage, output: DepthOutput | DepthModelError, cfg: Config | SceneSettings
+) -> ImageRecord:
+    """Finish one image: align, measure, encode. Returns its record (verdicts are decided per
+    scene from the metrics, by the same code that re-judges).
+
+    ``output`` comes from :func:`labelgen.depth.base.predict_checked` (validated: float32 depth,
+    bool mask of the image's size), or is the image's error."""
     rec = pending.record
-    cam = pending.camera
     if isinstance(output, BaseException):
-        rec.error = str(output)
+        rec.error = _message(output, pending.camera.image_path)
         return rec
-    try:
-        out = validate_output(output, cam.height, cam.width, cam.image_path)
-    except DepthModelError as exc:
-        rec.error = str(exc)
-        return rec
-    res, _ = align_depth(out.depth, out.mask, pending.lidar_depth, cfg)
+    res, _ = align_depth(output.depth, output.mask, pending.lidar, cfg)
     rec.alignment = Alignment.from_result(res)
     aligned = None
     if not res.degenerate:
-        aligned = np.where(out.mask, res.scale * out.depth + res.shift, 0.0).astype(np.float32)
+        aligned = np.where(output.mask, res.scale * output.depth + res.shift, 0.0).astype(np.float32)
         aligned[aligned <= 0] = 0.0
         rec.depth = encode_depth_png16(aligned)
-    rec.metrics = Metrics.from_mapping(compute_metrics(pending.image, pending.lidar_depth, out.mask, aligned))
+    rec.metrics = Metrics.from_mapping(compute_metrics(pending.image, pending.lidar, output.mask, aligned))
     return rec
 
 
+def project_lidar(points: np.ndarray, camera: Camera, params: ProjectionParams) -> SparseDepth:
+    """The LiDAR pixels of one camera: the compiled kernel, or the camera's own projector (e.g.
+    Waymo's rolling shutter) followed by z-buffer and see-through removal."""
+    if camera.projector is not None:  # dataset-specific camera model
+        u, v, z, _ = camera.projector(points, params.min_depth_m)
+        return sparse_depth_from_pixels(u, v, z, camera.width, camera.height, params)
+    return lidar_depth_sparse(
+        points, camera.K, camera.T_world_cam, camera.width, camera.height, camera.distortion, params
+    )
+
+
 def _prepare(
-    scene: Scene, frame: Frame, camera: Camera, points: np.ndarray | None, lidar_error: str | None, cfg: Config
+    scene: Scene,
+    frame: Frame,
+    camera: Camera,
+    points: np.ndarray | None,
+    lidar_error: str | None,
+    settings: SceneSettings | Config,
 ) -> PendingImage | ImageRecord:
     """Read and project one camera; returns a PendingImage, or a finished error record."""
+    settings = SceneSettings.from_config(settings)
     rec = _base_record(scene, frame, camera)
     if lidar_error is not None:
         rec.error = lidar_error
@@ -155,18 +232,11 @@ def _prepare(
     except Exception as exc:  # noqa: BLE001 - any failure of one image is recorded in its row
         rec.error = _message(exc, camera.image_path)
         return rec
-    params = cfg.projection.params()
-    if camera.projector is not None:  # dataset-specific camera model (e.g. Waymo rolling shutter)
-        u, v, z, _ = camera.projector(points, params.min_depth_m)
-        lidar = sparse_depth_from_pixels(u, v, z, camera.width, camera.height, params).to_dense()
-    else:
-        lidar = lidar_depth_image(
-            points, camera.K, camera.T_world_cam, camera.width, camera.height, camera.distortion, params
-        )
-    rec.lidar_depth = encode_depth_png16(lidar, sparse=True)
-    if cfg.output.embed_images:
+    lidar = project_lidar(points, camera, settings.projection)
+    rec.lidar_depth = encode_depth_png16(lidar.to_dense(), sparse=True)  # the one dense LiDAR image
+    if settings.embed_images:
         rec.image = bytes(data)
-    return PendingImage(record=rec, image=image, lidar_depth=lidar, camera=camera)
+    return PendingImage(record=rec, image=image, lidar=lidar, camera=camera)
 
 
 def _message(exc: BaseException, path: str) -> str:
@@ -174,26 +244,23 @@ def _message(exc: BaseException, path: str) -> str:
     return msg if path in msg else f"{path}: {msg}"
 
 
-def _predict_batch(model: DepthModel, batch: list[PendingImage]) -> list[DepthOutput | DepthModelError]:
-    """``model.predict`` on a batch; a batch that fails as a whole is retried image by image, so a
-    single poisonous image only costs its own row (a DepthModelError naming it)."""
-    inputs = [DepthInput(image=p.image, K=np.asarray(p.camera.K), image_path=p.camera.image_path) for p in batch]
+def _predict(model: DepthModel, batch: list[PendingImage]) -> list[DepthOutput | DepthModelError]:
+    return predict_checked(model, [p.model_input() for p in batch])
+
+
+def _label_batch(batch: list[PendingImage], outputs: Future, settings: SceneSettings) -> list[ImageRecord]:
+    return [label_image(p, o, settings) for p, o in zip(batch, outputs.result())]
+
+
+def _group_key(model: DepthModel, pending: PendingImage) -> Any:
+    """The model's batch key of an image (what predict_checked batches by); an image whose key
+    fails is grouped by its shape, and predict_checked records the failure in its row."""
     try:
-        outputs = model.predict(inputs)
-        if len(outputs) != len(batch):
-            raise DepthModelError(f"model returned {len(outputs)} outputs for a batch of {len(batch)} images")
-    except Exception as exc:  # noqa: BLE001 - a failing batch is retried image by image
-        if len(batch) == 1:
-            return [DepthModelError(_message(exc, batch[0].camera.image_path))]
-        outs: list[DepthOutput | DepthModelError] = []
-        for p in batch:
-            outs.extend(_predict_batch(model, [p]))
-        return outs
-    return list(outputs)
-
-
-def _label_batch(batch: list[PendingImage], outputs: Future, cfg: Config) -> list[ImageRecord]:
-    return [label_image(p, o, cfg) for p, o in zip(batch, outputs.result())]
+        key = batch_key(model, pending.model_input())
+        hash(key)
+        return key
+    except Exception:  # noqa: BLE001 - reported per image by predict_checked
+        return ("shape", pending.image.shape)
 
 
 class _ProducerFailed:
@@ -206,7 +273,7 @@ class _ProducerFailed:
 _END = object()
 
 
-def _produce(adapter: Adapter, scene: Scene, cfg: Config, out: queue.Queue, stop: threading.Event) -> None:
+def _produce(adapter: Adapter, scene: Scene, settings: SceneSettings, out: queue.Queue, stop: threading.Event) -> None:
     """Prepare thread: read, decode and project every camera of the scene, in order, into ``out``."""
 
     def put(item: Any) -> bool:
@@ -226,7 +293,7 @@ def _produce(adapter: Adapter, scene: Scene, cfg: Config, out: queue.Queue, stop
             except Exception as exc:  # noqa: BLE001 - a broken LiDAR file fails the frame's rows only
                 lidar_error = str(exc) or type(exc).__name__
             for camera in frame.cameras:
-                if not put(_prepare(scene, frame, camera, points, lidar_error, cfg)):
+                if not put(_prepare(scene, frame, camera, points, lidar_error, settings)):
                     return
     except BaseException as exc:  # noqa: BLE001 - re-raised by the consumer, where the old code raised it
         put(_ProducerFailed(exc))
@@ -242,8 +309,9 @@ def iter_scene_rows(
     Three stages overlap so the model (the GPU) never waits for the CPU work around it:
 
     1. a prepare thread reads, decodes and projects the next images into a bounded queue;
-    2. a model thread runs ``predict`` on one batch after another; a batch holds images of one
-       size (per-size pending lists), so mixed-size rigs (Waymo) still fill whole batches;
+    2. a model thread runs :func:`~labelgen.depth.base.predict_checked` on one batch after another;
+       a batch holds images of one :func:`~labelgen.depth.base.batch_key` (per-key pending lists),
+       so mixed-size rigs (Waymo) still fill whole batches;
     3. finish threads align, filter and encode finished batches while the model runs the next
        (:func:`_finish_threads` of them; batches are collected in submission order).
 
@@ -253,27 +321,28 @@ def iter_scene_rows(
     and at most finish threads + 2 batches wait for the model or the finish threads.
     """
     batch_size = max(1, int(getattr(model, "batch_size", cfg.model.batch_size) or cfg.model.batch_size))
+    settings = SceneSettings.from_config(cfg)
     prepared: queue.Queue = queue.Queue(maxsize=2 * batch_size)
     stop = threading.Event()
     producer = threading.Thread(
-        target=_produce, args=(adapter, scene, cfg, prepared, stop), name="labelgen-prepare", daemon=True
+        target=_produce, args=(adapter, scene, settings, prepared, stop), name="labelgen-prepare", daemon=True
     )
     model_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="labelgen-model")
     n_finish = _finish_threads()
     finish_pool = ThreadPoolExecutor(max_workers=n_finish, thread_name_prefix="labelgen-finish")
     max_in_flight = n_finish + 2
     slots: list[ImageRecord | None] = []  # output order; None = not finished yet
-    groups: dict[tuple[int, ...], list[tuple[int, PendingImage]]] = {}
+    groups: dict[Any, list[tuple[int, PendingImage]]] = {}
     in_flight: deque[tuple[Future, list[int]]] = deque()
     emitted = 0
 
-    def flush(key: tuple[int, ...]) -> None:
+    def flush(key: Any) -> None:
         batch = groups.pop(key)
         images = [p for _, p in batch]
-        predicted = model_pool.submit(_predict_batch, model, images)
+        predicted = model_pool.submit(_predict, model, images)
         # The model pool has one thread and runs batches FIFO; a finish thread labels batch k
         # (waiting for its prediction) while the model runs batch k + 1.
-        in_flight.append((finish_pool.submit(_label_batch, images, predicted, cfg), [s for s, _ in batch]))
+        in_flight.append((finish_pool.submit(_label_batch, images, predicted, settings), [s for s, _ in batch]))
         while len(in_flight) > max_in_flight:
             collect()
 
@@ -294,7 +363,7 @@ def iter_scene_rows(
                 raise item.exc
             slots.append(None)
             if isinstance(item, PendingImage):
-                key = item.image.shape
+                key = _group_key(model, item)
                 groups.setdefault(key, []).append((len(slots) - 1, item))
                 if len(groups[key]) >= batch_size:
                     flush(key)

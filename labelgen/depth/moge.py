@@ -17,6 +17,10 @@ both, so depth values need no correction, only resampling.
 
 Inference runs with ``apply_mask=False``: MoGe's depth stays finite everywhere and the validity
 mask is returned separately (the alignment and the overlap metric need both).
+
+Batching (by virtual image size, :meth:`MoGeModel.batch_key`), the one-at-a-time retry of a
+failing batch and output validation are :func:`labelgen.depth.base.predict_checked`'s;
+``predict_batch`` runs one batch.
 """
 
 from __future__ import annotations
@@ -24,14 +28,13 @@ from __future__ import annotations
 import logging
 import math
 import warnings
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, validate_output
+from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, predict_checked
 from labelgen.depth.spec import ModelLoadError, ModelSpecError, sha256_file
 
 __all__ = ["MoGeModel", "fov_x_degrees", "from_virtual", "needs_resampling", "to_virtual", "virtual_pinhole"]
@@ -198,35 +201,62 @@ class MoGeModel:
 
     # -- DepthModel ---------------------------------------------------------------------------
     def predict(self, inputs: list[DepthInput]) -> list[DepthOutput | DepthModelError]:
-        """Depth + mask per input at the stored image size, or a DepthModelError for that image."""
-        results: list[DepthOutput | DepthModelError | None] = [None] * len(inputs)
-        prepared: dict[int, tuple[np.ndarray, np.ndarray | None, float]] = {}
-        groups: dict[tuple[int, int], list[int]] = defaultdict(list)
-        for idx, inp in enumerate(inputs):
-            try:
-                image_v, K_v, fov = self._prepare(inp)
-            except DepthModelError as e:
-                results[idx] = e
-                continue
-            prepared[idx] = (image_v, K_v, fov)
-            groups[image_v.shape[:2]].append(idx)
-        for idxs in groups.values():
-            for start in range(0, len(idxs), self.batch_size):
-                self._run_chunk(inputs, idxs[start : start + self.batch_size], prepared, results)
-        return results  # type: ignore[return-value]
+        """Depth + mask per input at the stored image size, or a DepthModelError for that image
+        (through :func:`~labelgen.depth.base.predict_checked`: batching, retries, validation)."""
+        return predict_checked(self, inputs)
+
+    def batch_key(self, inp: DepthInput) -> tuple[int, int]:
+        """The (height, width) the network sees: the image's, or its virtual pinhole's."""
+        K = self._check_K(inp)
+        height, width = np.shape(inp.image)[:2]
+        if needs_resampling(K, width, height):
+            _, wv, hv = virtual_pinhole(K, width, height)
+            return (hv, wv)
+        return (height, width)
+
+    def predict_batch(self, inputs: list[DepthInput]) -> list[DepthOutput | DepthModelError]:
+        """One batch of inputs that share a :meth:`batch_key` through one ``infer`` call.
+
+        Raises :class:`DepthModelError` when the batch fails as a whole."""
+        if not inputs:
+            return []
+        prepared = [self._prepare(inp) for inp in inputs]
+        sizes = {p[0].shape[:2] for p in prepared}
+        if len(sizes) != 1:
+            raise DepthModelError(
+                f"MoGe model {self.identity['file']}: one batch needs one (virtual) image size, got {sorted(sizes)}; "
+                "call predict (or labelgen.depth.base.predict_checked), which batches by size"
+            )
+        try:
+            depth, mask = self._infer([p[0] for p in prepared], [p[2] for p in prepared])
+        except Exception as e:  # noqa: BLE001 - torch errors (OOM, shape) fail the batch
+            raise DepthModelError(f"MoGe model {self.identity['file']} failed: {type(e).__name__}: {e}") from e
+        results: list[DepthOutput | DepthModelError] = []
+        for k, (inp, (_, K_v, _)) in enumerate(zip(inputs, prepared)):
+            height, width = np.asarray(inp.image).shape[:2]
+            d, m = depth[k], mask[k]
+            if K_v is not None:
+                d, m = from_virtual(d, m, K_v, np.asarray(inp.K, np.float64), width, height)
+            # Non-finite depth (never expected with apply_mask=False) is invalid, never NaN in a valid pixel.
+            finite = np.isfinite(d)
+            m = m & finite & (d > 0)
+            d = np.where(finite, d, 0.0).astype(np.float32)
+            results.append(DepthOutput(depth=d, mask=m))
+        return results
 
     # -- internals ----------------------------------------------------------------------------
-    def _prepare(self, inp: DepthInput) -> tuple[np.ndarray, np.ndarray | None, float]:
-        image = np.asarray(inp.image)
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or 0 in image.shape:
-            raise DepthModelError(
-                f"{inp.image_path}: image must be (H, W, 3) uint8 RGB, got shape {image.shape} dtype {image.dtype}"
-            )
+    @staticmethod
+    def _check_K(inp: DepthInput) -> np.ndarray:
         K = np.asarray(inp.K, np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise DepthModelError(
                 f"{inp.image_path}: K must be a finite 3x3 matrix with positive focal lengths, got {K}"
             )
+        return K
+
+    def _prepare(self, inp: DepthInput) -> tuple[np.ndarray, np.ndarray | None, float]:
+        image = np.asarray(inp.image)
+        K = self._check_K(inp)
         height, width = image.shape[:2]
         if needs_resampling(K, width, height):
             image_v, K_v = to_virtual(image, K)
@@ -260,37 +290,6 @@ class MoGeModel:
         if depth_np.shape != expected or mask_np.shape != expected:
             raise DepthModelError(f"MoGe returned depth {depth_np.shape} / mask {mask_np.shape}, expected {expected}")
         return depth_np, mask_np
-
-    def _run_chunk(self, inputs, chunk, prepared, results) -> None:
-        try:
-            depth, mask = self._infer([prepared[i][0] for i in chunk], [prepared[i][2] for i in chunk])
-        except Exception as e:  # noqa: BLE001 - torch errors (OOM, shape) become per-image errors
-            if len(chunk) > 1:
-                log.warning(
-                    "MoGe batch of %d failed (%s: %s); retrying one image at a time", len(chunk), type(e).__name__, e
-                )
-                for i in chunk:
-                    self._run_chunk(inputs, [i], prepared, results)
-                return
-            results[chunk[0]] = DepthModelError(
-                f"{inputs[chunk[0]].image_path}: MoGe model {self.identity['file']} failed: {type(e).__name__}: {e}"
-            )
-            return
-        for k, i in enumerate(chunk):
-            inp = inputs[i]
-            height, width = np.asarray(inp.image).shape[:2]
-            d, m = depth[k], mask[k]
-            K_v = prepared[i][1]
-            if K_v is not None:
-                d, m = from_virtual(d, m, K_v, np.asarray(inp.K, np.float64), width, height)
-            # Non-finite depth (never expected with apply_mask=False) is invalid, never NaN in a valid pixel.
-            finite = np.isfinite(d)
-            m = m & finite & (d > 0)
-            d = np.where(finite, d, 0.0).astype(np.float32)
-            try:
-                results[i] = validate_output(DepthOutput(depth=d, mask=m), height, width, inp.image_path)
-            except DepthModelError as e:
-                results[i] = e
 
 
 def _import_moge_v2() -> type:

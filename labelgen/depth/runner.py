@@ -1,43 +1,37 @@
-"""Backend-independent part of the array-model runners: preprocess, batch, decode, resize back.
+"""Backend-independent part of the array-model runners: preprocess, run one batch, decode, resize back.
 
 Public: :class:`BatchedDepthRunner` (base of the ONNX and TorchScript backends), :data:`DEFAULT_BATCH_SIZE`.
 
 A backend only implements ``_forward(x) -> (depth_out, mask_out | None)`` on one normalised
 (N, 3, h, w) float32 batch. Everything else is here, so both backends behave identically:
 
-1. each image gets a model input size (fixed from the model/spec, or the dynamic long-side rule);
-   images with the same input size are batched together, in input order;
+1. each image gets a model input size (fixed from the model/spec, or the dynamic long-side rule):
+   that is the runner's :meth:`~BatchedDepthRunner.batch_key`;
 2. images are resized (INTER_AREA down / INTER_LINEAR up), scaled to [0, 1] and normalised;
-3. the batch runs; if the batch as a whole fails (exception, malformed output) it is retried one
-   image at a time so a single poisonous image only costs its own row;
-4. per image: mask -> validity, disparity -> depth, NaN/inf/negative checks at model resolution,
-   resize back to the image size, :func:`labelgen.depth.base.validate_output`.
+3. the batch runs (a fixed-batch ONNX model is fed padded batches of its size); a failure or a
+   malformed output raises a :class:`~labelgen.depth.base.DepthModelError` for the batch;
+4. per image: mask -> validity, disparity -> depth, NaN/inf/negative checks at model resolution
+   (before the resize could blur a bad value into its neighbours), resize back to the image size.
+
+Batching by key and size, the one-at-a-time retry of a failing batch and the validation of every
+output are :func:`labelgen.depth.base.predict_checked`'s, not the runner's; ``predict`` goes
+through it, ``predict_batch`` is the raw batch call it makes.
 """
 
 from __future__ import annotations
 
-import logging
 from abc import ABC, abstractmethod
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, validate_output
+from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, _brief, predict_checked
 from labelgen.depth.resize import dynamic_input_size, resize_depth, resize_image, resize_mask
 from labelgen.depth.spec import ModelLoadError, ModelSpec, ModelSpecError, resolve_spec, sha256_file
 
 __all__ = ["DEFAULT_BATCH_SIZE", "BatchedDepthRunner"]
 
 DEFAULT_BATCH_SIZE = 4
-log = logging.getLogger(__name__)
-
-
-def _brief(e: BaseException, limit: int = 400) -> str:
-    """``Type: message`` on one line; TorchScript errors carry a whole traceback whose last line is the cause."""
-    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-    text = lines[-1] if lines else ""
-    return f"{type(e).__name__}: {text[:limit]}"
 
 
 class _BatchOutputError(Exception):
@@ -55,7 +49,7 @@ def _check_weights_file(path: Path, backend: str) -> Path:
 
 
 class BatchedDepthRunner(ABC):
-    """Shared ``predict`` for backends that map an (N, 3, h, w) float batch to raw output arrays.
+    """Shared ``predict_batch`` for backends that map an (N, 3, h, w) float batch to raw output arrays.
 
     Subclasses call :meth:`_setup` first, then load the model, then :meth:`_finish_setup` with the
     spec completed from the model (fixed input size, resolved names).
@@ -101,23 +95,45 @@ class BatchedDepthRunner(ABC):
             return self.spec.input_size
         return dynamic_input_size(height, width, self.spec.long_side, self.spec.multiple_of)
 
+    def batch_key(self, inp: DepthInput) -> tuple[int, int]:
+        """Images with the same model input size run in one batch."""
+        height, width = np.shape(inp.image)[:2]
+        return self.input_size_for(height, width)
+
     def predict(self, inputs: list[DepthInput]) -> list[DepthOutput | DepthModelError]:
-        """Dense depth + mask per input at the image's own size, or a :class:`DepthModelError` for that sample."""
-        results: list[DepthOutput | DepthModelError | None] = [None] * len(inputs)
-        groups: dict[tuple[int, int], list[int]] = defaultdict(list)
-        for idx, inp in enumerate(inputs):
-            image = np.asarray(inp.image)
-            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or 0 in image.shape:
-                results[idx] = DepthModelError(
-                    f"{inp.image_path}: image must be (H, W, 3) uint8 RGB, got shape {image.shape} dtype {image.dtype}; "
-                    "convert grayscale/RGBA/float images in the adapter"
-                )
-                continue
-            groups[self.input_size_for(image.shape[0], image.shape[1])].append(idx)
-        for size, idxs in groups.items():
-            for start in range(0, len(idxs), self.batch_size):
-                self._predict_chunk(inputs, idxs[start : start + self.batch_size], size, results)
-        return results  # type: ignore[return-value]
+        """Dense depth + mask per input at the image's own size, or a :class:`DepthModelError` for that
+        sample (through :func:`~labelgen.depth.base.predict_checked`: batching, retries, validation)."""
+        return predict_checked(self, inputs)
+
+    def predict_batch(self, inputs: list[DepthInput]) -> list[DepthOutput | DepthModelError]:
+        """One batch of inputs that share a :meth:`batch_key`: run the network, decode each image.
+
+        Raises :class:`DepthModelError` when the batch as a whole fails; an image whose own output
+        is unusable is a :class:`DepthModelError` item."""
+        if not inputs:
+            return []
+        sizes = {self.batch_key(inp) for inp in inputs}
+        if len(sizes) != 1:
+            raise DepthModelError(
+                f"{self.backend} model {self.path.name}: one batch needs one input size, got {sorted(sizes)}; "
+                "call predict (or labelgen.depth.base.predict_checked), which batches by size"
+            )
+        size = sizes.pop()
+        x = self._prepare([inp.image for inp in inputs], size)
+        try:
+            depth, mask = self._run_batch(x)
+        except Exception as e:  # the backend's own errors (onnxruntime Fail, torch RuntimeError) or bad output
+            hint = "" if self.spec.input_size is not None else " (a fixed-size model needs input_size in its spec)"
+            raise DepthModelError(
+                f"{self.backend} model {self.path.name} failed at input size {size[0]}x{size[1]}{hint}: {_brief(e)}"
+            ) from e
+        results: list[DepthOutput | DepthModelError] = []
+        for k, inp in enumerate(inputs):
+            try:
+                results.append(self._decode(depth[k], None if mask is None else mask[k], inp))
+            except DepthModelError as e:
+                results.append(e)
+        return results
 
     # -- internals ---------------------------------------------------------------------------
     def _prepare(self, images: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
@@ -131,6 +147,10 @@ class BatchedDepthRunner(ABC):
 
     def _run_batch(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         n = len(x)
+        if self.fixed_batch is not None and n > self.fixed_batch:  # the graph takes exactly that many
+            parts = [self._run_batch(x[s : s + self.fixed_batch]) for s in range(0, n, self.fixed_batch)]
+            masks = [m for _, m in parts]
+            return np.concatenate([d for d, _ in parts]), None if masks[0] is None else np.concatenate(masks)
         if self.fixed_batch is not None and n < self.fixed_batch:
             # Pad with copies of the last image; their outputs are dropped below.
             x = np.concatenate([x, np.repeat(x[-1:], self.fixed_batch - n, axis=0)])
@@ -155,38 +175,9 @@ class BatchedDepthRunner(ABC):
             raise _BatchOutputError(f"{what} output is empty (shape {arr.shape})")
         return arr
 
-    def _predict_chunk(
-        self,
-        inputs: list[DepthInput],
-        chunk: list[int],
-        size: tuple[int, int],
-        results: list[DepthOutput | DepthModelError | None],
-    ) -> None:
-        x = self._prepare([inputs[i].image for i in chunk], size)
-        try:
-            depth, mask = self._run_batch(x)
-        except Exception as e:  # the backend's own errors (onnxruntime Fail, torch RuntimeError) or bad output
-            if len(chunk) > 1:
-                log.warning(
-                    "%s: batch of %d failed (%s); retrying one image at a time", self.path.name, len(chunk), _brief(e)
-                )
-                for i in chunk:
-                    self._predict_chunk(inputs, [i], size, results)
-                return
-            hint = "" if self.spec.input_size is not None else " (a fixed-size model needs input_size in its spec)"
-            results[chunk[0]] = DepthModelError(
-                f"{inputs[chunk[0]].image_path}: {self.backend} model {self.path.name} failed at input size "
-                f"{size[0]}x{size[1]}{hint}: {_brief(e)}"
-            )
-            return
-        for k, i in enumerate(chunk):
-            try:
-                results[i] = self._decode(depth[k], None if mask is None else mask[k], inputs[i])
-            except DepthModelError as e:
-                results[i] = e
-
     def _decode(self, depth_m: np.ndarray, mask_m: np.ndarray | None, inp: DepthInput) -> DepthOutput:
-        """One image's raw model output (model resolution) -> validated output at image resolution."""
+        """One image's raw model output (model resolution) -> output at image resolution (validated
+        afterwards by :func:`~labelgen.depth.base.predict_checked`)."""
         spec = self.spec
         height, width = inp.image.shape[:2]
         depth_m = depth_m.astype(np.float32, copy=False)
@@ -222,4 +213,4 @@ class BatchedDepthRunner(ABC):
         if spec.output_kind == "disparity" and not valid_m.all():
             mask = mask & resize_mask(valid_m, size)
         depth *= mask  # zero outside the mask (0 = no depth); cheaper than boolean-index assignment
-        return validate_output(DepthOutput(depth=depth, mask=mask), height, width, inp.image_path)
+        return DepthOutput(depth=depth, mask=mask)

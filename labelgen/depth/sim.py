@@ -34,7 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, validate_output
+from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, predict_checked
 
 __all__ = ["SimModel", "affine_params"]
 
@@ -89,7 +89,12 @@ class SimModel:
 
     def predict(self, inputs: list[DepthInput]) -> list[DepthOutput | DepthModelError]:
         """One output per input, in order; a missing or mismatched truth file gives a
-        :class:`DepthModelError` item naming the file."""
+        :class:`DepthModelError` item naming the file (through
+        :func:`~labelgen.depth.base.predict_checked`, as every backend)."""
+        return predict_checked(self, inputs)
+
+    def predict_batch(self, inputs: list[DepthInput]) -> list[DepthOutput | DepthModelError]:
+        """The raw batch call: each input on its own (the simulation has no batch dimension)."""
         out: list[DepthOutput | DepthModelError] = []
         for item in inputs:
             try:
@@ -141,4 +146,4 @@ class SimModel:
         s, t = affine_params(self.seed, item.image_path, min_seen)
         noise = _smooth_field(_rng(self.seed, item.image_path, "noise"), h, w, (4, 7), NOISE_REL)
         depth = np.where(mask, (seen - t) / s * (1.0 + noise), 0.0).astype(np.float32)
-        return validate_output(DepthOutput(depth=depth.astype(np.float32), mask=mask), h, w, item.image_path)
+        return DepthOutput(depth=depth, mask=mask)

@@ -34,6 +34,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from labelgen.geometry import SparseDepth
+
 __all__ = [
     "REFERENCE_WIDTH",
     "EXPOSURE_LOW",
@@ -55,8 +57,17 @@ EXPOSURE_HIGH = 250
 METRIC_NAMES = ("overlap", "abs_rel", "delta1", "lidar_points", "uv_spread", "exposure", "sharpness")
 
 
-def overlap(mask: np.ndarray, lidar_depth: np.ndarray) -> float | None:
-    """Percent of LiDAR pixels where the model mask is valid; ``None`` without LiDAR pixels."""
+def overlap(mask: np.ndarray, lidar_depth: np.ndarray | SparseDepth) -> float | None:
+    """Percent of LiDAR pixels where the model mask is valid; ``None`` without LiDAR pixels.
+
+    ``lidar_depth``: the occupied pixels (:class:`~labelgen.geometry.SparseDepth`, what the pipeline
+    passes: a gather at those pixels) or the dense (H, W) image (a scan of every pixel); both give
+    the same value."""
+    if isinstance(lidar_depth, SparseDepth):
+        n = len(lidar_depth)
+        if n == 0:
+            return None
+        return 100.0 * int(np.count_nonzero(lidar_depth.gather(np.asarray(mask, dtype=bool)))) / n
     lid = lidar_depth > 0
     n = int(np.count_nonzero(lid))
     if n == 0:
@@ -64,30 +75,50 @@ def overlap(mask: np.ndarray, lidar_depth: np.ndarray) -> float | None:
     return 100.0 * int(np.count_nonzero(lid & np.asarray(mask, dtype=bool))) / n
 
 
-def depth_errors(aligned: np.ndarray | None, lidar_depth: np.ndarray) -> tuple[float | None, float | None]:
-    """``(abs_rel, delta1)`` of the aligned depth against LiDAR on pixels where both are > 0."""
+def depth_errors(
+    aligned: np.ndarray | None, lidar_depth: np.ndarray | SparseDepth
+) -> tuple[float | None, float | None]:
+    """``(abs_rel, delta1)`` of the aligned depth against LiDAR on pixels where both are > 0
+    (``lidar_depth`` sparse or dense, as for :func:`overlap`; the pixels are taken in row-major
+    order either way, so the sums and the values are the same)."""
     if aligned is None:
         return None, None
-    sel = (lidar_depth > 0) & (aligned > 0) & np.isfinite(aligned)
-    if not np.any(sel):
-        return None, None
-    a = aligned[sel].astype(np.float64)
-    lid = lidar_depth[sel].astype(np.float64)
+    if isinstance(lidar_depth, SparseDepth):
+        a_px = lidar_depth.gather(aligned)
+        l_px = lidar_depth.depth
+        sel = (l_px > 0) & (a_px > 0) & np.isfinite(a_px)
+        if not np.any(sel):
+            return None, None
+        a = a_px[sel].astype(np.float64)
+        lid = l_px[sel].astype(np.float64)
+    else:
+        sel = (lidar_depth > 0) & (aligned > 0) & np.isfinite(aligned)
+        if not np.any(sel):
+            return None, None
+        a = aligned[sel].astype(np.float64)
+        lid = lidar_depth[sel].astype(np.float64)
     abs_rel = float(np.mean(np.abs(a - lid) / lid))
     delta1 = float(np.mean(np.maximum(a / lid, lid / a) < 1.25))
     return abs_rel, delta1
 
 
-def uv_spread(lidar_depth: np.ndarray, reference_width: int = REFERENCE_WIDTH) -> float | None:
-    """Mean of std(u), std(v) of the LiDAR pixel centres, scaled to ``reference_width``."""
-    i, j = np.nonzero(lidar_depth > 0)
+def uv_spread(lidar_depth: np.ndarray | SparseDepth, reference_width: int = REFERENCE_WIDTH) -> float | None:
+    """Mean of std(u), std(v) of the LiDAR pixel centres, scaled to ``reference_width`` (sparse or
+    dense ``lidar_depth``, as for :func:`overlap`)."""
+    if isinstance(lidar_depth, SparseDepth):
+        i = lidar_depth.lin // lidar_depth.width  # row-major, as np.nonzero of the dense image
+        j = lidar_depth.lin - i * lidar_depth.width
+        width = lidar_depth.width
+    else:
+        i, j = np.nonzero(lidar_depth > 0)
+        width = lidar_depth.shape[1]
     if i.size == 0:
         return None
     # Pixel (i, j) covers [j, j+1) x [i, i+1); its centre is (j + 0.5, i + 0.5). The offset does
     # not change a standard deviation but states which coordinates are meant.
     su = float(np.std(j + 0.5))
     sv = float(np.std(i + 0.5))
-    return 0.5 * (su + sv) * reference_width / lidar_depth.shape[1]
+    return 0.5 * (su + sv) * reference_width / width
 
 
 def grey(image: np.ndarray) -> np.ndarray:
@@ -122,17 +153,22 @@ def sharpness(image: np.ndarray, reference_width: int = REFERENCE_WIDTH) -> floa
 
 
 def compute_metrics(
-    image: np.ndarray, lidar_depth: np.ndarray, mask: np.ndarray, aligned: np.ndarray | None
+    image: np.ndarray, lidar: SparseDepth | np.ndarray, mask: np.ndarray, aligned: np.ndarray | None
 ) -> dict[str, Any]:
-    """All metric columns of one image (see the module docstring); ``None`` where undefined."""
-    lidar_depth = np.asarray(lidar_depth)
-    abs_rel, delta1 = depth_errors(aligned, lidar_depth)
+    """All metric columns of one image (see the module docstring); ``None`` where undefined.
+
+    ``lidar``: the LiDAR pixels as :class:`~labelgen.geometry.SparseDepth` (the pipeline's form:
+    the four LiDAR metrics then read only those pixels) or the dense (H, W) depth image (scanned;
+    the same values)."""
+    if not isinstance(lidar, SparseDepth):
+        lidar = np.asarray(lidar)
+    abs_rel, delta1 = depth_errors(aligned, lidar)
     return {
-        "overlap": overlap(mask, lidar_depth),
+        "overlap": overlap(mask, lidar),
         "abs_rel": abs_rel,
         "delta1": delta1,
-        "lidar_points": int(np.count_nonzero(lidar_depth > 0)),
-        "uv_spread": uv_spread(lidar_depth),
+        "lidar_points": len(lidar) if isinstance(lidar, SparseDepth) else int(np.count_nonzero(lidar > 0)),
+        "uv_spread": uv_spread(lidar),
         "exposure": exposure(image),
         "sharpness": sharpness(image),
     }
