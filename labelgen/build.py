@@ -27,9 +27,10 @@ from labelgen import __version__, scene_task
 from labelgen.config import dump_toml, label_config, label_hash, verdict_hash
 from labelgen.errors import LabelgenError
 from labelgen.filters.rules import thresholds_for
+from labelgen.manifests.claims import claim, live_claim, release_all
 from labelgen.manifests.manifest import build_manifest, write_manifest
 from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporaries, file_sha256
-from labelgen.manifests.store import file_matches, read_record, write_failure, write_record
+from labelgen.manifests.store import file_matches, iter_records, read_record, write_failure, write_record
 from labelgen.rejudge import rejudge_scene, rules_identity
 from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, verdict_meta
 from labelgen.types import Scene
@@ -53,8 +54,8 @@ class BuildSummary:
 
     @property
     def ok(self) -> bool:
-        t = self.manifest["totals"]
-        return t["errors"] == 0 and not self.failed_scenes
+        """No scene of this build (built, resumed or re-judged) failed or holds an error row."""
+        return not self.failed_scenes and not any(r.errors for r in self.results)
 
     def line(self) -> str:
         t = self.manifest["totals"]
@@ -88,10 +89,19 @@ def selection(req: BuildRequest, adapter: Any) -> dict[str, Any]:
     }
 
 
-def select_scenes(adapter: Any, names: list[str] | None, limit: int | None) -> list[Scene]:
+def select_scenes(
+    adapter: Any, names: list[str] | None, limit: int | None, part: tuple[int, int] | None = None
+) -> list[Scene]:
+    """The scenes of a build: ``names`` (de-duplicated, in the given order) or all, then part ``i``
+    of ``n`` (every n-th scene from the i-th, 1-based: the parts of one list are disjoint and cover
+    it), then at most ``limit``."""
     from labelgen.adapters import DatasetError
 
     scenes = adapter.scenes()
+    ids = [s.id for s in scenes]
+    if len(set(ids)) != len(ids):
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        raise DatasetError(f"the dataset lists scene id(s) {', '.join(dup[:5])} more than once; fix its index files")
     if names:
         names = list(dict.fromkeys(names))  # a scene named twice is built once
         by_id = {s.id: s for s in scenes}
@@ -102,6 +112,9 @@ def select_scenes(adapter: Any, names: list[str] | None, limit: int | None) -> l
                 + ", ".join(s.id for s in scenes[:5])
             )
         scenes = [by_id[n] for n in names]
+    if part is not None:
+        i, n = part
+        scenes = scenes[i - 1 :: n]
     if limit is not None:
         scenes = scenes[: max(0, limit)]
     return scenes
@@ -115,6 +128,7 @@ class BuildPlan:
     rejudge: list[tuple[Scene, dict[str, Any]]] = field(default_factory=list)
     label: list[Scene] = field(default_factory=list)
     tampered: list[str] = field(default_factory=list)
+    order: list[str] = field(default_factory=list)
 
 
 def _shard_intact(out: Path, rec: dict[str, Any]) -> tuple[bool, bool]:
@@ -135,7 +149,7 @@ def _shard_intact(out: Path, rec: dict[str, Any]) -> tuple[bool, bool]:
 
 def plan_build(req: BuildRequest, scenes: list[Scene], label_sha: str, label_meta: dict[str, Any]) -> BuildPlan:
     out = Path(req.out)
-    plan = BuildPlan(label_sha256=label_sha, label_meta=label_meta)
+    plan = BuildPlan(label_sha256=label_sha, label_meta=label_meta, order=[s.id for s in scenes])
     for scene in scenes:
         rec = None if req.overwrite else read_record(out, scene.id)
         if rec is None or rec.get("status") != "built" or rec.get("label_sha256") != label_sha:
@@ -164,14 +178,14 @@ def run_build(
     executor_options: dict[str, Any] | None = None,
 ) -> BuildSummary:
     """Build (or resume, or re-judge) the labels of ``req`` into ``req.out``; returns the summary."""
-    from tqdm import tqdm
 
     from labelgen.depth import model_fingerprint
 
     t0 = time.perf_counter()
     out = Path(req.out)
     adapter = scene_task.open_adapter(req)
-    scenes = select_scenes(adapter, req.scenes, req.limit)
+    scenes = select_scenes(adapter, req.scenes, req.limit, getattr(req, "part", None))
+    _refuse_other_dataset(out, req)
     fingerprint = model_fingerprint(
         req.model, dataset_root=req.root, model_spec=req.model_spec, load=lambda: scene_task.open_model(req)
     )
@@ -192,8 +206,70 @@ def run_build(
     atomic_write_bytes(out / "config.toml", dump_toml(req.config.to_dict()).encode())
 
     plan = plan_build(req, scenes, label_sha, label_meta)
-    results: list[SceneResult] = [SceneResult(s.id, "skipped", rows=r["shard"]["rows"]) for s, r in plan.keep]
+    results: list[SceneResult] = [
+        SceneResult(s.id, "skipped", rows=r["shard"]["rows"], errors=r["shard"].get("errors", 0)) for s, r in plan.keep
+    ]
     notes: list[str] = []
+    try:
+        elsewhere = _claim_scenes(out, plan, label_sha)
+        if elsewhere:
+            notes.append(
+                f"{len(elsewhere)} scene(s) are being labelled by another job with the same configuration and were "
+                "left to it: " + ", ".join(elsewhere[:10])
+            )
+        return _run_planned(req, executor, show_progress, executor_options, out, plan, results, notes, t0, label_meta)
+    finally:
+        release_all(out)
+
+
+def _claim_scenes(out: Path, plan: BuildPlan, label_sha: str) -> list[str]:
+    """Claim every scene to label; returns the scenes another job is labelling with the same label
+    hash (dropped from the plan). A scene claimed with another label hash refuses the build."""
+    conflicts, elsewhere, mine = [], [], []
+    for scene in plan.label:
+        if claim(out, scene.id, label_sha):
+            mine.append(scene)
+            continue
+        other = live_claim(out, scene.id) or {}
+        (elsewhere if other.get("label_sha256") == label_sha else conflicts).append((scene.id, other))
+    if conflicts:
+        release_all(out)
+        sid, other = conflicts[0]
+        raise LabelgenError(
+            f"{out}: {len(conflicts)} scene(s) (e.g. {sid}) are being labelled right now by another job "
+            f"({other.get('writer', '?')}) with a different configuration (label hash "
+            f"{str(other.get('label_sha256', '?'))[:12]}); wait for it to finish, or write into another --out"
+        )
+    plan.label = mine
+    return [sid for sid, _ in elsewhere]
+
+
+def _refuse_other_dataset(out: Path, req: BuildRequest) -> None:
+    if req.overwrite:
+        return
+    for rec in iter_records(out):
+        if rec.get("dataset") not in (None, req.dataset):
+            raise LabelgenError(
+                f"{out}: holds labels of dataset {rec['dataset']!r} (scene {rec['scene']}), not {req.dataset!r}; "
+                "use another --out (or --overwrite to write into it anyway)"
+            )
+
+
+def _run_planned(
+    req: BuildRequest,
+    executor: str,
+    show_progress: bool,
+    executor_options: dict[str, Any] | None,
+    out: Path,
+    plan: BuildPlan,
+    results: list[SceneResult],
+    notes: list[str],
+    t0: float,
+    label_meta: dict[str, Any],
+) -> BuildSummary:
+    from tqdm import tqdm
+
+    label_sha = plan.label_sha256
     if plan.tampered:
         notes.append(
             f"{len(plan.tampered)} shard(s) changed on disk since they were written and are rebuilt: "
@@ -202,7 +278,9 @@ def run_build(
     for scene, rec in plan.rejudge:
         thresholds = thresholds_for(req.config.filter, scene.dataset)
         rejudge_scene(out, rec, thresholds, verdict_hash(thresholds, rules_identity()))
-        results.append(SceneResult(scene.id, "rejudged", rows=rec["shard"]["rows"]))
+        results.append(
+            SceneResult(scene.id, "rejudged", rows=rec["shard"]["rows"], errors=rec["shard"].get("errors", 0))
+        )
     if plan.rejudge:
         how = "model not run" if not plan.label else "model run only for the scenes to label"
         notes.append(f"thresholds changed: re-judged {len(plan.rejudge)} scenes from stored metrics, {how}")
@@ -239,7 +317,7 @@ def run_build(
     manifest = build_manifest(out, extra={"retried_scenes": retried} if retried else None)
     manifest["labelgen_version"] = __version__
     write_manifest(out, manifest)
-    order = {s.id: i for i, s in enumerate(scenes)}
+    order = {sid: i for i, sid in enumerate(plan.order)}
     results.sort(key=lambda r: order.get(r.scene, len(order)))
     return BuildSummary(
         out=out,

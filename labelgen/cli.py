@@ -38,6 +38,44 @@ def cli() -> None:
     """
 
 
+class _Workers(click.ParamType):
+    name = "N|auto"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, int):
+            return value
+        if str(value).strip().lower() == "auto":
+            import os
+
+            return max(1, os.cpu_count() or 1)
+        try:
+            n = int(str(value))
+        except ValueError:
+            n = 0
+        if n < 1:
+            self.fail(f"{value!r} is not a number of workers >= 1 (or auto)", param, ctx)
+        return n
+
+
+class _Part(click.ParamType):
+    name = "I/N"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        try:
+            i, n = (int(x) for x in str(value).split("/"))
+        except ValueError:
+            self.fail(f"{value!r} is not I/N (e.g. 2/4: the second of four parts)", param, ctx)
+        if not 1 <= i <= n:
+            self.fail(f"{value!r}: I must be between 1 and N", param, ctx)
+        return (i, n)
+
+
+WORKERS = _Workers()
+PART = _Part()
+
+
 def _parse_options(pairs: tuple[str, ...]) -> dict:
     import json
 
@@ -75,8 +113,21 @@ def _parse_options(pairs: tuple[str, ...]) -> dict:
     "--config", "config_path", default=None, type=click.Path(dir_okay=False), help="Config TOML overriding defaults."
 )
 @click.option("--scenes", multiple=True, help="Only these scene ids (repeatable).")
-@click.option("--limit", type=int, default=None, help="At most N scenes.")
-@click.option("--workers", type=int, default=1, show_default=True, help="Scenes processed in parallel (processes).")
+@click.option("--limit", type=click.IntRange(min=0), default=None, help="At most N scenes.")
+@click.option(
+    "--workers",
+    type=WORKERS,
+    default="1",
+    show_default=True,
+    help="Scenes processed in parallel (processes): a number >= 1, or auto (one per CPU core).",
+)
+@click.option(
+    "--part",
+    type=PART,
+    default=None,
+    help="I/N: build only the I-th of N disjoint parts of the scene list (1-based), for splitting one build "
+    "over N jobs writing into the same --out (see docs/scaling.md).",
+)
 @click.option(
     "--overwrite", is_flag=True, help="Rebuild every selected scene (default: resume, skipping finished scenes)."
 )
@@ -108,6 +159,7 @@ def build(
     address,
     refilter,
     quiet,
+    part,
 ) -> None:
     """Build depth labels for a dataset into OUT (resumable)."""
     from labelgen.config import load_config
@@ -138,6 +190,7 @@ def build(
         scenes=list(scenes) or None,
         limit=limit,
         workers=workers,
+        part=part,
         overwrite=overwrite,
         adapter_options=_parse_options(options),
     )
@@ -178,6 +231,47 @@ def _report(summary) -> None:
 
 @cli.command()
 @click.argument("out", type=click.Path(file_okay=False, exists=True))
+def manifest(out) -> None:
+    """Write OUT/manifest.json from every scene record (e.g. after N partitioned jobs).
+
+    \b
+    Every job writes the manifest when it ends; this rewrites it explicitly from all parts.
+    Example: labelgen manifest /labels/nuscenes
+    """
+    from labelgen.manifests.manifest import build_manifest, write_manifest
+
+    m = build_manifest(Path(out))
+    path = write_manifest(Path(out), m)
+    t = m["totals"]
+    click.echo(
+        f"labelgen: {t['scenes']} scenes, {t['images']} images: {t['accepted']} accepted, {t['rejected']} rejected, "
+        f"{t['errors']} errors, {t['failed_scenes']} failed scenes; manifest: {path}"
+    )
+    if t["failed_scenes"] or t["errors"]:
+        sys.exit(1)
+
+
+@cli.command()
+@click.argument("out", type=click.Path(file_okay=False, exists=True))
+def clean(out) -> None:
+    """Remove every temporary file and scene claim left in OUT by killed jobs.
+
+    Builds remove their own temporaries and those of dead processes of the same host; files of
+    writers on other hosts are removed only when older than a day. Run this when no job is
+    writing into OUT. Example: labelgen clean /labels/nuscenes
+    """
+    from labelgen.manifests.shards import clean_stale_temporaries
+
+    out = Path(out)
+    n = sum(clean_stale_temporaries(out / sub, all_writers=True) for sub in ("shards", "verdicts", "records", "."))
+    claims = list((out / "claims").glob("*.json")) if (out / "claims").is_dir() else []
+    for path in claims:
+        path.unlink(missing_ok=True)
+    click.echo(f"labelgen: removed {n} temporary files and {len(claims)} scene claims from {out}")
+
+
+@cli.command()
+@click.argument("out", type=click.Path(file_okay=False, exists=True))
 def upgrade(out) -> None:
     """Convert a build folder written by an older labelgen to the current schema (no model run).
 
@@ -196,7 +290,7 @@ def upgrade(out) -> None:
 )
 @click.option("--samples", type=click.IntRange(min=1), default=4, show_default=True, help="2 Hz samples per scene.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--workers", type=int, default=1, show_default=True)
+@click.option("--workers", type=WORKERS, default="1", show_default=True, help="Scenes in parallel (>= 1 or auto).")
 @click.option("--no-inject", is_flag=True, help="No injected failure patterns.")
 @click.option("--quiet", is_flag=True)
 def demo(out, n_scenes, samples, seed, workers, no_inject, quiet) -> None:
@@ -250,7 +344,6 @@ def datasets() -> None:
             click.echo(f"{'':10s} needs: {cls.needs}")
         for opt, type_str, default, help_text in describe_options(cls):
             click.echo(f"{'':10s} --option {opt}=...  [{type_str}; default {json.dumps(default)}] {help_text}")
-
 
 
 from labelgen.audit.cli import audit, inspect_cmd, verify  # noqa: E402 - commands of labelgen.audit

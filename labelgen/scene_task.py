@@ -57,6 +57,7 @@ class BuildRequest:
     workers: int = 1
     overwrite: bool = False
     adapter_options: dict[str, Any] = field(default_factory=dict)
+    part: tuple[int, int] | None = None  # (i, n): the i-th of n disjoint parts of the scene list, 1-based
 
     def adapter_key(self) -> tuple:
         # JSON, not a tuple of items: option values may be lists (e.g. returns=[1,2]).
