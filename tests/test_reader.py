@@ -444,3 +444,72 @@ def test_rows_without_a_dense_label_say_so(sim_build):
     row.update(depth=None, error="samples/x.jpg: image is empty or corrupt")
     with pytest.raises(ReaderError, match="has no 'depth'.*image is empty or corrupt"):
         labels.decode_depth(row)
+
+
+# --- generic readers: the folder needs no labelgen code (docs/schema.md) ------------------------------
+
+_JOIN = ["scene", "frame_index", "camera"]
+
+
+def _expected_verdicts(out: Path) -> dict[tuple, tuple]:
+    return {tuple(r[k] for k in KEY): (r["accepted"], list(r["reasons"])) for r in LabelSet(out).rows()}
+
+
+def test_pyarrow_datasets_read_and_join_the_folder(sim_build):
+    import pyarrow.dataset as ds
+
+    labels, verdicts = ds.dataset(sim_build / "shards").to_table(), ds.dataset(sim_build / "verdicts").to_table()
+    # Acero joins scalar columns (not list columns such as K or reasons): join the keys, then take.
+    pairs = (
+        labels.select(_JOIN)
+        .append_column("_l", pa.array(np.arange(labels.num_rows)))
+        .join(verdicts.select(_JOIN).append_column("_v", pa.array(np.arange(verdicts.num_rows))), keys=_JOIN)
+    )
+    table = labels.take(pairs["_l"])
+    for name in ("accepted", "reasons", "patterns"):
+        table = table.append_column(name, verdicts[name].take(pairs["_v"]))
+    assert table.num_rows == labels.num_rows == 18 and set(table.column_names) == set(COLUMNS)
+    got = {
+        tuple(r[k] for k in KEY): (r["accepted"], r["reasons"])
+        for r in table.select([*KEY, "accepted", "reasons"]).to_pylist()
+    }
+    assert got == _expected_verdicts(sim_build)
+    # Scalar columns join directly.
+    scalar = ds.dataset(sim_build / "shards").to_table(columns=[*_JOIN, "abs_rel"])
+    joined = scalar.join(verdicts.select([*_JOIN, "accepted"]), keys=_JOIN)
+    assert joined.num_rows == 18
+
+
+def test_pandas_reads_and_joins_the_folder(sim_build):
+    pd = pytest.importorskip("pandas")
+    out = str(sim_build)
+    df = pd.read_parquet(f"{out}/shards").merge(
+        pd.read_parquet(f"{out}/verdicts"), on=["scene", "frame_index", "camera"]
+    )
+    assert len(df) == 18 and set(df.columns) == set(COLUMNS)
+    got = {(r.scene, int(r.frame_index), r.camera): (bool(r.accepted), list(r.reasons)) for r in df.itertuples()}
+    assert got == _expected_verdicts(sim_build)
+
+
+def test_polars_reads_and_joins_the_folder(sim_build):
+    pl = pytest.importorskip("polars")
+    out = str(sim_build)
+    df = pl.read_parquet(f"{out}/shards/*.parquet").join(
+        pl.read_parquet(f"{out}/verdicts/*.parquet"), on=["scene", "frame_index", "camera"]
+    )
+    assert df.height == 18 and set(df.columns) == set(COLUMNS)
+    got = {(r["scene"], r["frame_index"], r["camera"]): (r["accepted"], r["reasons"]) for r in df.iter_rows(named=True)}
+    assert got == _expected_verdicts(sim_build)
+
+
+def test_duckdb_reads_and_joins_the_folder(sim_build):
+    duckdb = pytest.importorskip("duckdb")
+    out = str(sim_build)
+    sql = (
+        f"SELECT scene, frame_index, camera, accepted, reasons, depth FROM '{out}/shards/*.parquet' "
+        f"JOIN '{out}/verdicts/*.parquet' USING (scene, frame_index, camera)"
+    )
+    rows = duckdb.sql(sql).fetchall()
+    assert len(rows) == 18
+    assert {r[:3]: (r[3], list(r[4])) for r in rows} == _expected_verdicts(sim_build)
+    assert all(r[5] is None or bytes(r[5]).startswith(b"\x89PNG") for r in rows)
