@@ -93,8 +93,10 @@ class Config:
 
     def validate(self) -> None:
         p = self.projection
-        if p.min_depth_m < 0:
-            raise ConfigError("projection.min_depth_m must be >= 0")
+        for key in ("min_depth_m", "see_through_rel", "see_through_abs_m"):
+            value = getattr(p, key)
+            if not math.isfinite(value) or value < 0:
+                raise ConfigError(f"projection.{key} must be a finite number >= 0, not {value!r}")
         if p.see_through_window_px < 0 or (p.see_through_window_px > 1 and p.see_through_window_px % 2 == 0):
             raise ConfigError("projection.see_through_window_px must be 0, 1 or an odd number of pixels")
         if self.lidar.sweeps < 0:
@@ -164,9 +166,23 @@ def load_config(path: str | Path | None = None) -> Config:
         return config_from_dict({})
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        text = path.read_text()
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text (TOML) file") from None
+    if not text.strip():
+        raise ConfigError(
+            f"{path}: config file is empty (a full disk or an interrupted copy leaves such files); restore it or "
+            "drop --config to use the defaults"
+        )
+    if HEADER in text and END_MARKER not in text:
+        raise ConfigError(
+            f"{path}: config file written by labelgen is cut off (no {END_MARKER!r} line); write it again "
+            "(e.g. re-run `labelgen calibrate`)"
+        )
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     try:
@@ -224,9 +240,16 @@ def _toml_value(value: Any) -> str:
     raise TypeError(f"cannot write {value!r} as TOML")
 
 
+# First and last lines of every TOML file labelgen writes: a file with the first but not the last
+# was cut off (full disk, killed copy) and is refused instead of silently mixing in defaults.
+HEADER = "# labelgen config"
+END_MARKER = "# end of labelgen config"
+
+
 def dump_toml(data: dict[str, Any]) -> str:
-    """Nested dict (tables of scalars/lists, nested tables) -> TOML text."""
-    lines: list[str] = []
+    """Nested dict (tables of scalars/lists, nested tables) -> TOML text, between :data:`HEADER`
+    and :data:`END_MARKER` lines."""
+    lines: list[str] = [HEADER, ""]
 
     def emit(table: dict[str, Any], prefix: str) -> None:
         scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
@@ -241,4 +264,4 @@ def dump_toml(data: dict[str, Any]) -> str:
             emit(value, f"{prefix}.{key}" if prefix else key)
 
     emit(data, "")
-    return "\n".join(lines).rstrip() + "\n"
+    return "\n".join(lines).rstrip() + "\n\n" + END_MARKER + "\n"

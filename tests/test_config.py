@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from labelgen.config import Config, ConfigError, config_hash, dump_toml, load_config
+from labelgen.config import Config, ConfigError, dump_toml, label_hash, load_config, verdict_hash
 
 
 def test_defaults_load_without_a_file():
@@ -41,14 +41,30 @@ def test_bad_config_is_an_error_naming_the_key(tmp_path, text, key):
     assert str(p) in str(info.value)
 
 
-def test_config_hash_changes_with_any_setting_and_model():
+def test_label_hash_changes_with_label_settings_and_model_but_not_with_thresholds():
     a = Config()
     b = Config()
     model = {"backend": "onnx", "sha256": "x"}
-    assert config_hash(a, model, {}) == config_hash(b, model, {})
+    assert label_hash(a, model, {}) == label_hash(b, model, {})
     b.projection.min_depth_m = 1.5
-    assert config_hash(a, model, {}) != config_hash(b, model, {})
-    assert config_hash(a, model, {}) != config_hash(a, {"backend": "onnx", "sha256": "y"}, {})
+    assert label_hash(a, model, {}) != label_hash(b, model, {})
+    assert label_hash(a, model, {}) != label_hash(a, {"backend": "onnx", "sha256": "y"}, {})
+    c = Config()
+    c.align.trunc = 1.0
+    assert label_hash(a, model, {}) != label_hash(c, model, {})
+    d = Config()
+    d.filter = {"nuscenes": {"abs_rel_max": 0.1}}
+    d.model.batch_size = 17  # how the work is batched does not change the labels
+    d.output.row_group_rows = 5
+    assert label_hash(a, model, {}) == label_hash(d, model, {})
+    assert label_hash(a, model, {"dataset": "nuscenes"}) != label_hash(a, model, {"dataset": "kitti"})
+
+
+def test_verdict_hash_changes_with_thresholds_and_rules_only():
+    t = {"abs_rel_max": 0.2, "delta1_min": 0.5}
+    assert verdict_hash(t, {"rules": ["a"]}) == verdict_hash(dict(reversed(t.items())), {"rules": ["a"]})
+    assert verdict_hash(t, {"rules": ["a"]}) != verdict_hash({**t, "abs_rel_max": 0.3}, {"rules": ["a"]})
+    assert verdict_hash(t, {"rules": ["a"]}) != verdict_hash(t, {"rules": ["a", "b"]})
 
 
 def test_dumped_toml_loads_back_to_the_same_config(tmp_path):
