@@ -1,0 +1,84 @@
+"""Resume never trusts what it cannot check: a changed shard is rebuilt and named, never laundered."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from labelgen.cli import cli
+from labelgen.manifests.shards import file_sha256
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    from labelgen.synthetic import generate_world
+
+    root = tmp_path_factory.mktemp("tamperworld")
+    return Path(generate_world(root, scenes=2, samples=1, seed=4, width=160, height=96, inject=False).root)
+
+
+def _args(root: Path, out: Path) -> list[str]:
+    base = ["build", "--dataset", "nuscenes", "--root", str(root), "--version", "v1.0-mini", "--model", "sim"]
+    return [*base, "--out", str(out), "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def built(world, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("built") / "labels"
+    assert CliRunner().invoke(cli, _args(world, out)).exit_code == 0
+    return out
+
+
+def _flip_in_column(path: Path, column: str) -> None:
+    """Flip one byte inside ``column``'s first data page, keeping the file size."""
+    md = pq.ParquetFile(path).metadata
+    idx = md.schema.to_arrow_schema().get_field_index(column)
+    col = md.row_group(0).column(idx)
+    start = col.dictionary_page_offset or col.data_page_offset
+    offset = start + col.total_compressed_size - 3
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x5A
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("column", ["K", "abs_rel", "depth", "patterns_footer"])
+def test_a_changed_shard_is_rebuilt_on_resume_and_named(world, built, tmp_path, column):
+    out = tmp_path / "labels"
+    shutil.copytree(built, out)
+    path = sorted((out / "shards").glob("*.parquet"))[0]
+    original = path.read_bytes()
+    if column == "patterns_footer":  # the footer (metadata) instead of a column chunk
+        data = bytearray(original)
+        data[-20] ^= 0x5A
+        path.write_bytes(bytes(data))
+    else:
+        _flip_in_column(path, column)
+    assert path.read_bytes() != original and len(path.read_bytes()) == len(original)
+    result = CliRunner().invoke(cli, _args(world, out))
+    assert result.exit_code == 0, result.output
+    assert "changed on disk since they were written and are rebuilt" in result.output
+    assert path.stem in result.output
+    assert "1 built, 1 resumed" in result.output
+    assert path.read_bytes() == original  # rebuilt to the original rows
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert {e["sha256"] for e in manifest["shards"]} == {file_sha256(p) for p in (out / "shards").glob("*.parquet")}
+
+
+def test_a_byte_flip_that_keeps_size_and_mtime_is_never_written_into_the_manifest(world, built, tmp_path):
+    out = tmp_path / "labels"
+    shutil.copytree(built, out)
+    path = sorted((out / "shards").glob("*.parquet"))[0]
+    recorded = json.loads((out / "manifest.json").read_text())["shards"][0]["sha256"]
+    st = path.stat()
+    _flip_in_column(path, "K")
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    result = CliRunner().invoke(cli, _args(world, out))
+    assert result.exit_code == 0 and "0 built, 2 resumed" in result.output  # cheap checks pass...
+    # ... but the manifest keeps the checksum the writer recorded, so `labelgen verify` catches it.
+    assert json.loads((out / "manifest.json").read_text())["shards"][0]["sha256"] == recorded != file_sha256(path)
