@@ -14,6 +14,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import torch
 from click.testing import CliRunner
@@ -23,7 +24,7 @@ from labelgen.geometry import inv_T, project_points
 from labelgen.manifests.manifest import build_manifest, write_manifest
 from labelgen.manifests.shards import read_shard_info, shard_path, verdict_path
 from labelgen.manifests.store import read_scene, write_scene
-from labelgen.reader import LabelSet, ReaderError
+from labelgen.reader import LabelSet, ReaderError, SchemaVersionError
 from labelgen.torch import Clips, resize_sparse_depth, scale_intrinsics
 
 SCENE = "synth-0000"
@@ -210,3 +211,18 @@ def test_bad_arguments_are_clear_errors(build):
         Clips(build, frames=1, views=1, size=(0, 10))
     with pytest.raises(ReaderError, match="only 6 cameras"):
         Clips(build, frames=1, views=7)
+
+
+def test_a_folder_of_schema_version_1_is_refused_naming_labelgen_upgrade(build, tmp_path):
+    """Verdict columns inside the shard, no verdicts/ or records/: Clips names the upgrade command."""
+    joined = read_scene(build, shard_path(build, SCENE))
+    meta = {**read_shard_info(shard_path(build, SCENE)).meta, "schema_version": 1}
+    out = tmp_path / "v1"
+    path = out / "shards" / f"{SCENE}.parquet"
+    path.parent.mkdir(parents=True)
+    pq.write_table(joined.replace_schema_metadata({"labelgen": json.dumps(meta)}), path)
+    manifest = json.loads((build / "manifest.json").read_text())
+    manifest["shards"][0]["bytes"] = path.stat().st_size
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(SchemaVersionError, match=rf"{path}: .*schema version 1.*`labelgen upgrade {out}`"):
+        Clips(out, frames=1, views=1)

@@ -198,3 +198,11 @@ def test_view_without_open3d_names_the_extra(monkeypatch):
     monkeypatch.setattr(ins, "open3d_available", lambda: False)
     with pytest.raises(ins.InspectError, match=r"labelgen\[viz\]"):
         ins.view_points(np.zeros((1, 3)), np.zeros((1, 3), np.uint8))
+
+
+def test_a_folder_of_schema_version_1_is_refused_naming_labelgen_upgrade(build, tmp_path):
+    out = copy_build(build, tmp_path / "labels")
+    manifest = json.loads((out / "manifest.json").read_text())
+    (out / "manifest.json").write_text(json.dumps({**manifest, "schema_version": 1}))
+    result = CliRunner().invoke(inspect_cmd, [str(out), "--scene", manifest["shards"][0]["scenes"][0]])
+    assert result.exit_code == 2 and f"labelgen upgrade {out}" in result.output

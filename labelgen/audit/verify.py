@@ -347,8 +347,8 @@ def _verify_shard(out: Path, info: _Scene, entry: dict[str, Any], report: Verify
     rel = info.shard_rel
     rec = info.record
     if rec is not None:
-        _compare_record(rel, entry, {**(rec.get("shard") or {}), "label_sha256": rec.get("label_sha256")},
-                        ("path", "rows", "bytes", "sha256", "label_sha256"), report)  # fmt: skip
+        recorded = {**(rec.get("shard") or {}), "label_sha256": rec.get("label_sha256")}
+        _compare_record(rel, entry, recorded, ("path", "rows", "bytes", "sha256", "label_sha256"), report)
     info.label_sha256 = entry.get("label_sha256")
     if not _check_file(out, rel, entry, report):
         return
@@ -463,10 +463,10 @@ def _verify_verdicts(
             f"(other thresholds or rules); {fix}",
         )
     elif "verdict_sha256" in entry and vsha != entry["verdict_sha256"]:
+        listed = _short(entry["verdict_sha256"])
         report.problem(
-            rel, f"stale verdicts: judged with verdict_sha256 {_short(vsha)}, the manifest lists "
-            f"{_short(entry['verdict_sha256'])}; {fix}",
-        )  # fmt: skip
+            rel, f"stale verdicts: judged with verdict_sha256 {_short(vsha)}, the manifest lists {listed}; {fix}"
+        )
     if info.label_sha256 is not None and meta.get("label_sha256") not in (None, info.label_sha256):
         report.problem(
             rel,
