@@ -13,11 +13,22 @@ and without example images) and ``labelgen verify``.
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import time
 from pathlib import Path
 
 import numpy as np
+
+
+def _current(out: Path) -> bool:
+    """Whether ``out`` holds a finished build of this labelgen's schema (a reusable work folder)."""
+    from labelgen.manifests.schema import SCHEMA_VERSION
+
+    try:
+        return json.loads((out / "manifest.json").read_text()).get("schema_version") == SCHEMA_VERSION
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def demo_build(work: Path) -> Path:
@@ -26,8 +37,9 @@ def demo_build(work: Path) -> Path:
     from labelgen.synthetic import generate_world
 
     out = work / "demo" / "labels"
-    if (out / "manifest.json").exists():
+    if _current(out):
         return out
+    shutil.rmtree(work / "demo", ignore_errors=True)  # absent, or left by a labelgen of another schema
     generate_world(work / "demo" / "world", scenes=2, samples=4, seed=0, inject=True)
     root = next((work / "demo" / "world").rglob("v1.0-mini")).parent
     req = BuildRequest(

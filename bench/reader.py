@@ -16,6 +16,8 @@ access over a large build: each clip reads whole blob column chunks of its row g
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -25,12 +27,17 @@ from torch.utils.data import DataLoader
 
 from labelgen.build import BuildRequest, run_build
 from labelgen.config import load_config
+from labelgen.manifests.schema import SCHEMA_VERSION
 from labelgen.torch import Clips
 
 
 def _build(world: Path, out: Path, embed: bool) -> Path:
-    if (out / "manifest.json").is_file():
-        return out
+    try:  # reuse a finished build of this schema (--out); rebuild one of another labelgen
+        if json.loads((out / "manifest.json").read_text()).get("schema_version") == SCHEMA_VERSION:
+            return out
+    except (OSError, ValueError, AttributeError):
+        pass
+    shutil.rmtree(out, ignore_errors=True)
     cfg = load_config(None)
     cfg.output.embed_images = embed
     req = BuildRequest(dataset="nuscenes", root=str(world), out=str(out), model="sim", config=cfg, version="v1.0-mini")
