@@ -341,6 +341,8 @@ def test_shards_without_a_later_nullable_column_read_it_as_null(sim_build, tmp_p
     row = next(labels.rows())
     assert row["frame_T_world_ego"] is None and "frame_T_world_ego" not in set(row)
     np.testing.assert_array_equal(labels.reference_pose(SCENE), row_T(row, "T_world_ego"))
+    joined = store.read_scene(out, shard_path(out, SCENE))  # the store's reader fills it with nulls too
+    assert joined.column_names == list(COLUMNS) and joined.column("frame_T_world_ego").null_count == joined.num_rows
 
 
 def test_unknown_shard_schema_version_fails_naming_the_shard(sim_build, tmp_path):

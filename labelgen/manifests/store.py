@@ -39,6 +39,7 @@ from labelgen.manifests.schema import (
     READABLE_SCHEMA_VERSIONS,
     SCHEMA_VERSION,
     VERDICT_FIELDS,
+    column,
 )
 from labelgen.manifests.shards import (
     META_KEY,
@@ -301,7 +302,14 @@ def read_scene(out: Path, shard: Path, columns: Iterable[str] | None = None) -> 
     pf = pq.ParquetFile(shard)
     meta = json.loads((pf.schema_arrow.metadata or {}).get(META_KEY, b"{}"))
     check_schema(meta, shard)
-    table = pf.read(columns=read_cols)
+    table = pf.read(columns=[c for c in read_cols if c in pf.schema_arrow.names])
+    for name in read_cols:
+        if name not in table.column_names:
+            # A nullable column added after the shard was written (no schema bump) reads as null.
+            col = column(name)
+            if col.required:
+                raise LabelgenError(f"{shard}: required column {name!r} is missing; not a labelgen shard")
+            table = table.append_column(pa.field(name, col.type), pa.nulls(table.num_rows, col.type))
     if want_verdict:
         vpath = Path(out) / "verdicts" / shard.name
         if not vpath.exists():
