@@ -1,7 +1,7 @@
 """The ``labelgen`` command line.
 
-Commands: ``build``, ``demo``, ``datasets``, ``calibrate`` (and ``audit``, ``verify``, ``inspect``
-from :mod:`labelgen.audit.cli`).
+Commands: ``build``, ``upgrade``, ``demo``, ``datasets`` (and ``audit``, ``verify``, ``inspect``
+from :mod:`labelgen.audit.cli`, ``calibrate`` from :mod:`labelgen.filters.cli`).
 
 Errors: a :class:`labelgen.errors.LabelgenError` or an ``OSError`` raised by any command is printed
 as ``labelgen: error: <message>`` with exit status 2 (:mod:`labelgen.cli_errors`); anything else is
