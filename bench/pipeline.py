@@ -35,6 +35,7 @@ from labelgen.manifests.shards import shard_path, write_shard
 from labelgen.pipeline import iter_scene_rows
 from labelgen.scene_task import BuildRequest, judge_columns, open_adapter
 
+EXTRA = ("metrics_lidar", "align_selection")  # "of which" rows, not part of the total
 STAGES = (
     "read",
     "decode",
@@ -173,7 +174,7 @@ def stage_costs(adapter, scenes, model, cfg, out: Path, repeat: int = 3) -> tupl
 
 
 def _stage_pass_all(adapter, scenes, model, cfg, out: Path):
-    total = dict.fromkeys((*STAGES, "metrics_lidar"), 0.0)
+    total = dict.fromkeys((*STAGES, *EXTRA), 0.0)
     n_img = 0
     rows: list = []
     for scene in scenes:
@@ -188,6 +189,19 @@ def _stage_pass_all(adapter, scenes, model, cfg, out: Path):
     return total, n_img, (out / "stage-bench.parquet").stat().st_size
 
 
+def _align_selection(lidar, depth, mask) -> None:
+    """The pixel selection of the alignment (model depth and LiDAR where both exist), timed on its
+    own as the "of which" row of the alignment stage: a gather at the LiDAR pixels (sparse form)
+    or a scan of the dense image."""
+    if isinstance(lidar, np.ndarray):
+        sel = (lidar > 0) & mask & np.isfinite(depth)
+        depth[sel], lidar[sel]
+    else:
+        d = lidar.gather(depth)
+        keep = lidar.gather(mask) & np.isfinite(d)
+        d[keep], lidar.depth[keep]
+
+
 def _lidar_metrics(lidar, mask, aligned) -> None:
     """The LiDAR part of compute_metrics (overlap, abs_rel/delta1, lidar_points, uv_spread), timed
     on its own as the "of which" row of the metrics stage."""
@@ -195,25 +209,25 @@ def _lidar_metrics(lidar, mask, aligned) -> None:
 
     M.overlap(mask, lidar)
     M.depth_errors(aligned, lidar)
-    int(np.count_nonzero(lidar > 0))
+    len(lidar)
     M.uv_spread(lidar)
 
 
 def _stage_pass(scene, frames, model, cfg):
     """Stages of one scene's ``frames``; returns (seconds per stage, images, label rows)."""
-    from labelgen.depth.base import validate_output
+    from labelgen.depth.base import predict_checked
     from labelgen.filters.metrics import compute_metrics
-    from labelgen.geometry import lidar_depth_image
     from labelgen.manifests.codec import encode_depth_png16
     from labelgen.manifests.records import Alignment, Metrics
-    from labelgen.pipeline import _base_record, align_depth, decode_image
+    from labelgen.pipeline import SceneSettings, _base_record, align_depth, decode_image, project_lidar
     from labelgen.thresholds import thresholds_for
 
     inner = getattr(model, "inner", model)  # the stage table times the model without the bench's sleep
-    t = dict.fromkeys((*STAGES, "metrics_lidar"), 0.0)
+    t = dict.fromkeys((*STAGES, *EXTRA), 0.0)
     n_img = 0
     records = []
     clock = time.perf_counter
+    settings = SceneSettings.from_config(cfg)
     for frame in frames:
         t0 = clock()
         points = np.asarray(frame.load_points(), np.float64)
@@ -225,12 +239,10 @@ def _stage_pass(scene, frames, model, cfg):
             t1 = clock()
             img = decode_image(data, cam)
             t2 = clock()
-            lid = lidar_depth_image(
-                points, cam.K, cam.T_world_cam, cam.width, cam.height, cam.distortion, cfg.projection.params()
-            )
+            lid = project_lidar(points, cam, settings.projection)  # the kernel's sparse pixels
             t3 = clock()
             rec = _base_record(scene, frame, cam)
-            rec.lidar_depth = encode_depth_png16(lid, sparse=True)
+            rec.lidar_depth = encode_depth_png16(lid.to_dense(), sparse=True)
             t4 = clock()
             t["read"] += t1 - t0
             t["decode"] += t2 - t1
@@ -238,12 +250,12 @@ def _stage_pass(scene, frames, model, cfg):
             t["encode_lidar"] += t4 - t3
             pend.append((rec, img, lid, cam))
         t0 = clock()
-        outs = inner.predict([DepthInput(img, np.asarray(cam.K), cam.image_path) for _, img, _, cam in pend])
-        outs = [validate_output(o, cam.height, cam.width, cam.image_path) for o, (_, _, _, cam) in zip(outs, pend)]
+        # the pipeline's model boundary: batching, retries, output validation
+        outs = predict_checked(inner, [DepthInput(img, np.asarray(cam.K), cam.image_path) for _, img, _, cam in pend])
         t["model"] += clock() - t0
         for (rec, img, lid, _), out_ in zip(pend, outs):
             t0 = clock()
-            res, _ = align_depth(out_.depth, out_.mask, lid, cfg)
+            res, _ = align_depth(out_.depth, out_.mask, lid, settings)
             aligned = None
             if not res.degenerate:
                 aligned = np.where(out_.mask, res.scale * out_.depth + res.shift, 0.0).astype(np.float32)
@@ -256,7 +268,10 @@ def _stage_pass(scene, frames, model, cfg):
             rec.metrics = Metrics.from_mapping(compute_metrics(img, lid, out_.mask, aligned))
             t3 = clock()
             _lidar_metrics(lid, out_.mask, aligned)
-            t["metrics_lidar"] += clock() - t3
+            t4 = clock()
+            _align_selection(lid, out_.depth, out_.mask)
+            t["metrics_lidar"] += t4 - t3
+            t["align_selection"] += clock() - t4
             t["alignment"] += t1 - t0
             t["encode_depth"] += t2 - t1
             t["metrics"] += t3 - t2
@@ -328,14 +343,19 @@ def main() -> None:
         print()
         inner = getattr(model, "inner", model).identity.get("backend")
         print(f"stages: serial, one thread, {n_img} images of {w}x{h}, model {inner}, fastest of {args.stage_repeat}")
-        print(f"| {'stage':<23} | {'ms / image':>10} |")
-        print(f"|{'-' * 25}|{'-' * 12}|")
+        print(f"| {'stage':<30} | {'ms / image':>10} |")
+        print(f"|{'-' * 32}|{'-' * 12}|")
+        extra = {
+            "alignment": ("align_selection", "of which selection"),
+            "metrics": ("metrics_lidar", "of which LiDAR"),
+        }
         for name, ms in stages:
-            if name != "metrics_lidar":
-                print(f"| {name:<23} | {ms:>10.2f} |")
-            if name == "metrics":
-                print(f"| {'metrics: of which LiDAR':<23} | {dict(stages)['metrics_lidar']:>10.2f} |")
-        print(f"| {'total':<23} | {sum(ms for name, ms in stages if name != 'metrics_lidar'):>10.2f} |")
+            if name not in EXTRA:
+                print(f"| {name:<30} | {ms:>10.2f} |")
+            if name in extra:
+                key, label = extra[name]
+                print(f"| {name + ': ' + label:<30} | {dict(stages)[key]:>10.2f} |")
+        print(f"| {'total':<30} | {sum(ms for name, ms in stages if name not in EXTRA):>10.2f} |")
         print(f"\nshard bytes per image: {bytes_per_image / 1024:.1f} KiB")
     sys.stdout.flush()
 

@@ -20,6 +20,7 @@ from labelgen.depth import (
     load_model,
     model_identity_key,
 )
+from labelgen.depth.base import batch_key, predict_checked, validate_output
 from labelgen.depth.onnx_backend import OnnxDepthModel
 from labelgen.depth.resize import dynamic_input_size
 from labelgen.depth.spec import SPEC_KEYS, load_spec
@@ -361,8 +362,24 @@ def test_failed_batch_is_retried_one_image_at_a_time(backend, tmp_path):
     first_only = open_model(backend, build(backend, tmp_path, "first", dynamic=True, bad="batch"), batch_size=3)
     rng = np.random.default_rng(11)
     images = [random_image(rng, 40, 60) for _ in range(3)]
+    # the backend only runs the batch (and says it failed); the retry is the boundary's
+    with pytest.raises(DepthModelError, match="3 images|1 images"):
+        first_only.predict_batch(inputs_of(*images))
+    for a, b in zip(predict_checked(first_only, inputs_of(*images)), clean.predict(inputs_of(*images))):
+        np.testing.assert_allclose(ok(a).depth, ok(b).depth)
+    # model.predict of a backend is the same boundary
     for a, b in zip(first_only.predict(inputs_of(*images)), clean.predict(inputs_of(*images))):
         np.testing.assert_allclose(ok(a).depth, ok(b).depth)
+
+
+def test_backend_batch_call_refuses_mixed_input_sizes(tmp_path):
+    model = open_model("onnx", build("onnx", tmp_path, "dyn", dynamic=True))
+    rng = np.random.default_rng(13)
+    mixed = inputs_of(random_image(rng, 40, 60), random_image(rng, 60, 40))
+    assert batch_key(model, mixed[0]) != batch_key(model, mixed[1])
+    with pytest.raises(DepthModelError, match="one input size"):
+        model.predict_batch(mixed)
+    assert all(isinstance(o, DepthOutput) for o in model.predict(mixed))
 
 
 def test_static_torchscript_without_input_size_fails_per_sample_with_a_hint(tmp_path):
@@ -531,3 +548,178 @@ def test_onnx_identity_hashes_external_weight_files(tmp_path):
     assert model.identity["external_data"] == {"ext.onnx.data": hashlib.sha256(data).hexdigest()}
     assert "external_data" not in OnnxDepthModel(src).identity
     ok(model.predict(inputs_of(np.full((40, 60, 3), 200, np.uint8)))[0])
+
+
+# --- the model boundary: predict_checked ------------------------------------------------------------
+
+
+class FakeModel:
+    """A python-style model: predict(inputs) only; ``behave(inputs)`` decides what a call does."""
+
+    def __init__(self, behave=None, batch_size: int = 4) -> None:
+        self.batch_size = batch_size
+        self.identity = {"backend": "fake"}
+        self.calls: list[list[str]] = []
+        self.behave = behave
+
+    def predict(self, inputs):
+        self.calls.append([i.image_path for i in inputs])
+        if self.behave is not None:
+            return self.behave(inputs)
+        return [good_output(i) for i in inputs]
+
+
+def good_output(inp, dtype=np.float32) -> DepthOutput:
+    h, w = inp.image.shape[:2]
+    return DepthOutput(depth=np.full((h, w), 7, dtype=dtype), mask=np.ones((h, w), bool))
+
+
+def sized_inputs(*shapes) -> list[DepthInput]:
+    return [DepthInput(np.zeros((*hw, 3), np.uint8), np.eye(3), f"cam/img{i}.jpg") for i, hw in enumerate(shapes)]
+
+
+def test_predict_checked_batches_by_size_and_batch_size_and_keeps_input_order():
+    model = FakeModel(batch_size=2)
+    inputs = sized_inputs((4, 6), (5, 6), (4, 6), (4, 6), (5, 6))
+    out = predict_checked(model, inputs)
+    assert [o.depth.shape for o in out] == [(4, 6), (5, 6), (4, 6), (4, 6), (5, 6)]
+    assert model.calls == [["cam/img0.jpg", "cam/img2.jpg"], ["cam/img3.jpg"], ["cam/img1.jpg", "cam/img4.jpg"]]
+    assert predict_checked(model, []) == []
+
+
+def test_predict_checked_retries_a_failing_batch_one_image_at_a_time():
+    def poisoned(inputs):
+        if any(i.image_path == "cam/img1.jpg" for i in inputs):
+            raise RuntimeError("CUDA error: an illegal memory access")
+        return [good_output(i) for i in inputs]
+
+    model = FakeModel(poisoned, batch_size=3)
+    out = predict_checked(model, sized_inputs((4, 6), (4, 6), (4, 6)))
+    assert isinstance(out[1], DepthModelError)
+    assert str(out[1]).startswith("cam/img1.jpg: model fake failed: RuntimeError: CUDA error")
+    assert isinstance(out[0], DepthOutput) and isinstance(out[2], DepthOutput)
+    assert model.calls == [
+        ["cam/img0.jpg", "cam/img1.jpg", "cam/img2.jpg"],
+        ["cam/img0.jpg"],
+        ["cam/img1.jpg"],
+        ["cam/img2.jpg"],
+    ]
+
+
+@pytest.mark.parametrize(
+    "result",
+    [
+        lambda inputs: [good_output(i) for i in inputs][:-1],  # one output short
+        lambda inputs: None,  # not a list at all
+        lambda inputs: [good_output(inputs[0])] * (len(inputs) + 1),
+    ],
+)
+def test_wrong_number_of_outputs_is_a_batch_failure_retried_per_image(result):
+    def behave(inputs):
+        return result(inputs) if len(inputs) > 1 else [good_output(i) for i in inputs]
+
+    out = predict_checked(FakeModel(behave, batch_size=2), sized_inputs((4, 6), (4, 6)))
+    assert all(isinstance(o, DepthOutput) for o in out)
+
+
+@pytest.mark.parametrize("exc", [SystemExit(3), KeyboardInterrupt(), GeneratorExit(), MemoryError()])
+def test_base_exceptions_of_model_code_are_per_image_errors_off_the_main_thread(exc):
+    # The pipeline calls the model on a worker thread: whatever model code raises there is a row error.
+    import concurrent.futures
+
+    def raising(inputs):
+        raise exc
+
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        out = pool.submit(predict_checked, FakeModel(raising, batch_size=2), sized_inputs((4, 6), (4, 6))).result()
+    assert all(isinstance(o, DepthModelError) for o in out)
+    assert type(exc).__name__ in str(out[0]) and "cam/img0.jpg" in str(out[0])
+
+
+def test_system_exit_in_a_model_is_a_row_error_and_ctrl_c_on_the_main_thread_propagates():
+    def exits(inputs):
+        raise SystemExit("model code called sys.exit")
+
+    out = predict_checked(FakeModel(exits), sized_inputs((4, 6)))
+    assert isinstance(out[0], DepthModelError) and "SystemExit: model code called sys.exit" in str(out[0])
+
+    def interrupted(inputs):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        predict_checked(FakeModel(interrupted), sized_inputs((4, 6)))
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float64, np.int32, np.uint16, np.int64, bool])
+def test_output_of_another_real_dtype_is_converted_to_float32(dtype):
+    model = FakeModel(lambda inputs: [good_output(i, dtype) for i in inputs])
+    (out,) = predict_checked(model, sized_inputs((4, 6)))
+    assert isinstance(out, DepthOutput) and out.depth.dtype == np.float32 and out.mask.dtype == bool
+    assert out.depth[0, 0] == (1.0 if dtype is bool else 7.0)
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (lambda o: DepthOutput(o.depth.astype(object), o.mask), "dtype object"),
+        (lambda o: DepthOutput(o.depth.astype(np.complex64), o.mask), "dtype complex64"),
+        (lambda o: DepthOutput(o.depth, o.mask.astype("U1")), "mask has dtype <U1"),
+        (lambda o: DepthOutput(o.depth[:-1], o.mask), "shape (3, 6)"),
+        (lambda o: (o.depth, o.mask), "tuple, expected a DepthOutput"),
+        (lambda o: None, "NoneType, expected a DepthOutput"),
+        (lambda o: DepthOutput(np.full_like(o.depth, 1e300, dtype=np.float64), o.mask), "NaN or infinite"),
+        (lambda o: DepthOutput(-o.depth, o.mask), "negative depth on 24"),
+        (lambda o: DepthOutput([[1.0, 2.0], [3.0]], o.mask), "not an array"),
+    ],
+)
+def test_unusable_output_is_a_row_error_never_an_exception(bad, message):
+    def behave(inputs):
+        outs = [good_output(i) for i in inputs]
+        outs[1] = bad(outs[1])
+        return outs
+
+    out = predict_checked(FakeModel(behave), sized_inputs((4, 6), (4, 6), (4, 6)))
+    assert isinstance(out[0], DepthOutput) and isinstance(out[2], DepthOutput)
+    assert isinstance(out[1], DepthModelError) and "cam/img1.jpg" in str(out[1]) and message in str(out[1])
+
+
+def test_invalid_pixels_may_hold_anything_and_error_items_pass_through():
+    def behave(inputs):
+        o = good_output(inputs[0])
+        o.depth[0, :] = np.nan
+        o.depth[1, :] = -5
+        o.mask[:2, :] = False
+        return [o, DepthModelError("cam/img1.jpg: no truth file"), DepthModelError("decoder says no")]
+
+    out = predict_checked(FakeModel(behave), sized_inputs((4, 6), (4, 6), (4, 6)))
+    assert isinstance(out[0], DepthOutput) and not out[0].mask[:2].any()
+    assert str(out[1]) == "cam/img1.jpg: no truth file"
+    assert str(out[2]) == "cam/img2.jpg: decoder says no"
+
+
+def test_bad_input_or_failing_batch_key_is_a_row_error_before_the_model_runs():
+    class Keyed(FakeModel):
+        def batch_key(self, inp):
+            if inp.image_path == "cam/img2.jpg":
+                raise ValueError("K is singular")
+            return "one"
+
+    model = Keyed()
+    inputs = sized_inputs((4, 6), (4, 6), (4, 6))
+    inputs[0] = DepthInput(np.zeros((4, 6), np.uint8), np.eye(3), "cam/gray.jpg")
+    out = predict_checked(model, inputs)
+    assert isinstance(out[0], DepthModelError) and "cam/gray.jpg: image must be (H, W, 3) uint8" in str(out[0])
+    assert isinstance(out[2], DepthModelError) and "K is singular" in str(out[2])
+    assert isinstance(out[1], DepthOutput) and model.calls == [["cam/img1.jpg"]]
+
+
+def test_validate_output_fast_path_and_slow_path_agree():
+    rng = np.random.default_rng(14)
+    depth = rng.uniform(0, 5, (30, 40)).astype(np.float32)
+    mask = rng.random((30, 40)) < 0.7
+    a = validate_output(DepthOutput(depth, mask), 30, 40, "x.jpg")
+    depth2 = depth.copy()
+    depth2[~mask] = np.nan  # forces the masked check; valid pixels unchanged
+    b = validate_output(DepthOutput(depth2, mask), 30, 40, "x.jpg")
+    np.testing.assert_array_equal(a.mask, b.mask)
+    np.testing.assert_array_equal(a.depth[mask], b.depth[mask])

@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from labelgen.geometry import (
     ProjectionParams,
+    SparseDepth,
     distort_normalized,
     inv_T,
     lidar_depth_image,
@@ -509,3 +510,40 @@ def test_without_numba_the_numpy_path_runs_with_a_warning(monkeypatch) -> None:
     assert any("pip install 'numba" in str(w.message) for w in caught)
     np.testing.assert_array_equal(got.lin, expected.lin)
     np.testing.assert_array_equal(got.depth, expected.depth)
+
+
+def test_sparse_depth_from_dense_gather_and_to_dense_round_trip() -> None:
+    rng = np.random.default_rng(13)
+    H, W = 17, 29
+    dense = np.where(rng.random((H, W)) < 0.1, rng.uniform(1, 80, (H, W)), 0.0).astype(np.float32)
+    dense[3, 4] = np.nan  # not a LiDAR pixel (0 and NaN mean "none")
+    sparse = SparseDepth.from_dense(dense)
+    sel = dense > 0
+    assert sparse.shape == (H, W) and len(sparse) == int(sel.sum())
+    np.testing.assert_array_equal(sparse.lin, np.flatnonzero(sel))  # sorted, row-major
+    np.testing.assert_array_equal(sparse.depth, dense[sel])
+    np.testing.assert_array_equal(sparse.to_dense(), np.where(sel, dense, 0))
+    rows, cols = np.nonzero(sel)
+    np.testing.assert_array_equal(sparse.rows, rows)
+    np.testing.assert_array_equal(sparse.cols, cols)
+    # gather reads another image at the LiDAR pixels in the order of a dense boolean selector
+    other = rng.standard_normal((H, W)).astype(np.float32)
+    np.testing.assert_array_equal(sparse.gather(other), other[sel])
+    rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(sparse.gather(rgb), rgb[sel])
+    with pytest.raises(ValueError, match="expected"):
+        sparse.gather(other[:-1])
+    with pytest.raises(ValueError, match="expected an"):
+        SparseDepth.from_dense(dense[None])
+
+
+def test_lidar_depth_image_is_the_dense_form_of_lidar_depth_sparse() -> None:
+    rng = np.random.default_rng(14)
+    for i in range(4):
+        problem = _random_problem(rng, bool(i % 2), bool(i // 2))
+        sparse = lidar_depth_sparse(*problem)
+        dense = lidar_depth_image(*problem)
+        np.testing.assert_array_equal(sparse.to_dense(), dense)
+        back = SparseDepth.from_dense(dense)
+        np.testing.assert_array_equal(back.lin, sparse.lin)
+        np.testing.assert_array_equal(back.depth, sparse.depth)

@@ -115,7 +115,8 @@ def validate_output(out: Any, height: int, width: int, image_path: str) -> Depth
     for what, arr in (("depth", depth), ("mask", mask)):
         if arr.dtype.kind not in _REAL_KINDS:
             raise DepthModelError(f"{image_path}: model {what} has dtype {arr.dtype}; expected real numbers or bool")
-    depth = depth.astype(np.float32, copy=False)
+    with np.errstate(over="ignore", invalid="ignore"):  # out of float32 range -> inf, refused below
+        depth = depth.astype(np.float32, copy=False)
     valid = mask if mask.dtype == bool else mask.astype(bool)
     # Fast path: the whole image is finite and non-negative (two passes, no gather).
     if depth.size and np.isfinite(depth).all() and depth.min() >= 0:
