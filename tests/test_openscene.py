@@ -615,17 +615,18 @@ def test_bad_option_value_is_a_one_line_dataset_error(fx, options, expect):
 
 
 def test_data_identity_survives_moving_the_root_changes_with_a_pickle_and_caches_digests(tmp_path, monkeypatch):
-    import labelgen.adapters.openscene as osmod
+    import labelgen.adapters as adapters_mod
 
     monkeypatch.setenv("LABELGEN_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(adapters_mod.IdentityDigest, "cache_min_bytes", 0)  # the fixture's pickles are small
     fx = write_openscene_fixture(tmp_path / "a" / "os", logs=2, frames=2, ground_points=10)
     before = OpenSceneAdapter(fx.root).data_identity()
-    assert before["dataset"] == "openscene" and before["files"] == 2 * 2  # name+size and content per pickle
+    assert before["dataset"] == "openscene" and before["files"] == 2  # one entry per log pickle
     hashed = []
-    real_sha = osmod.file_sha256
-    monkeypatch.setattr(osmod, "file_sha256", lambda p: hashed.append(p) or real_sha(p))
+    real_sha = adapters_mod.file_sha256
+    monkeypatch.setattr(adapters_mod, "file_sha256", lambda p: hashed.append(p) or real_sha(p))
     assert OpenSceneAdapter(fx.root).data_identity() == before
-    assert hashed == []  # digests came from the cache
+    assert hashed == []  # digests came from the on-disk cache
     moved = tmp_path / "b" / "moved"
     moved.parent.mkdir()
     (tmp_path / "a" / "os").rename(moved)

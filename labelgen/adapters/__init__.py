@@ -10,7 +10,8 @@ Public:
 * :func:`make_options`, :func:`has_option`, :func:`describe_options`, :func:`option` -- typed
   adapter options (from CLI strings / JSON values to the ``Options`` dataclass, and back).
 * :func:`register`, :func:`get_adapter`, :func:`available`, :func:`dataset_names` -- the registry.
-* :class:`DatasetError`, :class:`IdentityDigest`, :func:`resolve_inside`, :func:`parse_stride`.
+* :class:`DatasetError`, :class:`IdentityDigest`, :func:`file_sha256`, :func:`cache_dir`,
+  :func:`resolve_inside`, :func:`parse_stride`.
 
 An adapter turns a dataset folder into :class:`labelgen.types.Scene` ids and 2 Hz
 :class:`labelgen.types.Frame` objects in labelgen's conventions (OpenCV camera frame,
@@ -60,6 +61,8 @@ __all__ = [
     "dataset_names",
     "resolve_inside",
     "parse_stride",
+    "file_sha256",
+    "cache_dir",
 ]
 
 
@@ -344,52 +347,107 @@ class IdentityDigest:
     keeps the digest; editing, adding or removing a hashed file changes it. ``add_content`` hashes
     a file's bytes (tables, calibration); ``add_listing`` records only name and size (sensor files,
     which are never read for this); ``add_value`` records any other JSON-able fact.
+
+    The sha256 of files of at least ``cache_min_bytes`` is cached on disk
+    (``cache_dir()/identity-sha256.json``, by absolute path, size and mtime), so large tables are
+    hashed once per machine, not once per build; moving the root only costs one re-hash.
     """
 
+    cache_min_bytes: ClassVar[int] = 1 << 20
+    cache_name: ClassVar[str] = "identity-sha256.json"
+
     def __init__(self, root: str | Path) -> None:
-        self.root = Path(root).resolve()
+        self.root = Path(root)
+        self._root_resolved = self.root.resolve()
         self._entries: dict[str, str] = {}
+        self._cache: dict[str, dict[str, Any]] | None = None
+        self._cache_dirty = False
         self.bytes_hashed = 0
 
     def _rel(self, path: str | Path) -> str:
         p = Path(path)
-        try:
-            return p.resolve().relative_to(self.root).as_posix()
-        except ValueError:
-            return p.relative_to(self.root).as_posix() if p.is_absolute() else p.as_posix()
+        for base, candidate in ((self._root_resolved, p.resolve()), (self.root, p)):
+            try:
+                return candidate.relative_to(base).as_posix()
+            except ValueError:
+                continue
+        return f"<outside the root>/{p.name}"  # never an absolute path: the digest must survive a move
 
     def add_content(self, path: str | Path, sha256: str | None = None) -> None:
         """Hash the bytes of ``path`` (or use a known ``sha256``); a missing file is recorded as such."""
-        rel = self._rel(path)
-        if sha256 is None:
-            try:
-                sha256 = file_sha256(path)
-                self.bytes_hashed += Path(path).stat().st_size
-            except FileNotFoundError:
-                sha256 = "missing"
-        self._entries[f"content:{rel}"] = sha256
+        self._entries[f"content:{self._rel(path)}"] = sha256 if sha256 is not None else self._sha256(Path(path))
 
     def add_listing(self, path: str | Path) -> None:
         """Record the name and size of ``path`` (not its bytes)."""
-        rel = self._rel(path)
         try:
             size = str(Path(path).stat().st_size)
         except FileNotFoundError:
             size = "missing"
-        self._entries[f"size:{rel}"] = size
+        self._entries[f"size:{self._rel(path)}"] = size
 
     def add_value(self, key: str, value: Any) -> None:
+        """Record any JSON-able fact that identifies the data."""
         self._entries[f"value:{key}"] = json.dumps(value, sort_keys=True, default=str)
 
     @property
     def files(self) -> int:
-        return sum(1 for k in self._entries if not k.startswith("value:"))
+        """Number of files recorded (by content or by listing)."""
+        return len({k.split(":", 1)[1] for k in self._entries if not k.startswith("value:")})
 
     def hexdigest(self) -> str:
+        """The digest of everything added (order-independent); saves the sha256 cache if it grew."""
+        if self._cache_dirty:
+            self._save_cache()
         h = hashlib.sha256()
         for key in sorted(self._entries):
             h.update(f"{key}\0{self._entries[key]}\n".encode())
         return h.hexdigest()
+
+    # -- the on-disk sha256 cache ------------------------------------------------------------
+
+    def _sha256(self, path: Path) -> str:
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            return "missing"
+        if st.st_size < self.cache_min_bytes:
+            self.bytes_hashed += st.st_size
+            return file_sha256(path)
+        cache = self._load_cache()
+        key = str(path.resolve())
+        hit = cache.get(key)
+        if hit and hit.get("size") == st.st_size and hit.get("mtime_ns") == st.st_mtime_ns:
+            return str(hit["sha256"])
+        digest = file_sha256(path)
+        self.bytes_hashed += st.st_size
+        cache[key] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest}
+        self._cache_dirty = True
+        return digest
+
+    def _load_cache(self) -> dict[str, dict[str, Any]]:
+        if self._cache is None:
+            try:
+                data = json.loads((cache_dir() / self.cache_name).read_text())
+                self._cache = data if isinstance(data, dict) else {}
+            except (OSError, ValueError):
+                self._cache = {}
+        return self._cache
+
+    def _save_cache(self) -> None:
+        path = cache_dir() / self.cache_name
+        try:  # merge with what other processes wrote meanwhile; last writer wins per file
+            on_disk = json.loads(path.read_text())
+        except (OSError, ValueError):
+            on_disk = {}
+        merged = {**(on_disk if isinstance(on_disk, dict) else {}), **(self._cache or {})}
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+            tmp.write_text(json.dumps(merged, sort_keys=True))
+            os.replace(tmp, path)
+        except OSError:  # a read-only home is not an error: the digests are recomputed next time
+            pass
+        self._cache_dirty = False
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:

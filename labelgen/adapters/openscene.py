@@ -42,8 +42,8 @@ What it produces:
 
 Options (:class:`OpenSceneAdapter.Options`): ``cameras``, ``cache_logs``. There is no ``sweeps``
 option: OpenScene ships one merged cloud per 2 Hz frame and no intermediate sweeps. Data identity:
-name, size and content sha256 of every log pickle of the split (the sha256 is cached on disk by
-path, size and mtime, so a trainval split is hashed once).
+name, size and content sha256 of every log pickle of the split (:class:`IdentityDigest` caches the
+sha256 of large files on disk by path, size and mtime, so a trainval split is hashed once).
 
 Every metadata path is resolved inside ``sensor_blobs/<split>`` (:func:`resolve_inside`);
 errors name the file (pickle, frame token, field) and the fix.
@@ -69,7 +69,6 @@ from labelgen.adapters import (
     DatasetError,
     IdentityDigest,
     cache_dir,
-    file_sha256,
     option,
     register,
     resolve_inside,
@@ -351,40 +350,10 @@ class OpenSceneAdapter(Adapter):
         return present
 
     def _identity_files(self, digest: IdentityDigest) -> None:
-        """Every log pickle of the split: name, size and content sha256 (cached on disk)."""
-        cached = self._load_sha_cache()
-        changed = False
+        """Every log pickle of the split: name, size and content sha256 (cached on disk by the digest)."""
         for path in self.log_paths:
-            st = path.stat()
-            key = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
-            if key not in cached:
-                cached[key] = file_sha256(path)
-                changed = True
             digest.add_listing(path)
-            digest.add_content(path, sha256=cached[key])
-        if changed:
-            self._store_sha_cache(cached)
-
-    @staticmethod
-    def _sha_cache_path() -> Path:
-        return cache_dir() / "openscene-pickle-sha256.json"
-
-    def _load_sha_cache(self) -> dict[str, str]:
-        try:
-            data = json.loads(self._sha_cache_path().read_text())
-            return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
-        except (OSError, ValueError):
-            return {}
-
-    def _store_sha_cache(self, cached: dict[str, str]) -> None:
-        path = self._sha_cache_path()
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-            tmp.write_text(json.dumps(cached, sort_keys=True))
-            os.replace(tmp, path)
-        except OSError as exc:  # a read-only home: the sha256 is just recomputed next time
-            log.info("openscene: pickle digests not cached (%s)", exc)
+            digest.add_content(path)
 
     # --------------------------------------------------------------------------------------------
     # Public API
