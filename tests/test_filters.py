@@ -10,7 +10,6 @@ from types import SimpleNamespace
 
 import cv2
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 from scipy import ndimage
 
@@ -231,6 +230,95 @@ def test_vectorised_evaluation_equals_row_by_row():
 
 
 # --------------------------------------------------------------------------------------------------
+# the rule table
+
+
+def test_rule_table_ids_metrics_and_keys():
+    from labelgen.filters.metrics import METRIC_NAMES
+    from labelgen.filters.rules import RULE_INPUTS, RULES_TABLE, SIGNALS_TABLE
+    from labelgen.thresholds import ATTRIBUTION_KEYS, REJECT_KEYS, THRESHOLD_SPECS
+
+    # stable ids, in the order of the Verdicts columns
+    assert RULES == (
+        "low_overlap",
+        "high_abs_rel",
+        "low_delta1",
+        "scale_out_of_bounds",
+        "shift_out_of_bounds",
+        "few_lidar_points",
+        "low_uv_spread",
+        "degenerate_alignment",
+    )
+    assert RULE_INPUTS == (*METRIC_NAMES, "scale", "shift", "degenerate")
+    for r in RULES_TABLE + SIGNALS_TABLE:
+        assert r.metric in RULE_INPUTS
+        assert all(THRESHOLD_SPECS[k].metric == r.metric for k in r.threshold_keys)
+    # every threshold key is read by exactly one rule (reject) or signal (attribution)
+    assert sorted(k for r in RULES_TABLE for k in r.threshold_keys) == sorted(REJECT_KEYS)
+    assert sorted(k for s in SIGNALS_TABLE for k in s.threshold_keys) == sorted(ATTRIBUTION_KEYS)
+    for r in RULES_TABLE:
+        if r.kind in ("min", "max"):
+            assert THRESHOLD_SPECS[r.threshold_keys[0]].bound == r.kind
+        if r.kind == "bounds":
+            assert [THRESHOLD_SPECS[k].bound for k in r.threshold_keys] == ["min", "max"]
+
+
+def _firing_row(rule) -> dict:
+    """GOOD changed so that exactly ``rule`` fires."""
+    change = {
+        "low_overlap": {"overlap": 50.0},
+        "high_abs_rel": {"abs_rel": 0.9},
+        "low_delta1": {"delta1": 0.1},
+        "scale_out_of_bounds": {"scale": 5.0},
+        "shift_out_of_bounds": {"shift": 50.0},
+        "few_lidar_points": {"lidar_points": 10},
+        "low_uv_spread": {"uv_spread": 5.0},
+        "degenerate_alignment": {"degenerate": True},
+    }[rule.id]
+    return {**GOOD, **change}
+
+
+def test_each_rules_patterns_are_those_evaluate_can_give_it():
+    from labelgen.filters.rules import RULES_TABLE
+
+    for r in RULES_TABLE:
+        seen = set()
+        for signals in ({}, BAD_EXPOSURE, BLURRED):
+            v = verdict_row({**_firing_row(r), **signals}, NUS)
+            assert v["reasons"] == [r.id], (r.id, signals, v)
+            seen |= set(v["patterns"])
+        assert seen == set(r.patterns), (r.id, seen)
+
+
+def test_not_applicable_marks_missing_metrics_and_degenerate_bounds():
+    rows = [
+        GOOD,
+        {**GOOD, "abs_rel": None, "delta1": math.nan},
+        {**GOOD, "degenerate": True, "scale": 1.0, "shift": 0.0, "abs_rel": None, "delta1": None},
+        {**GOOD, "overlap": None, "uv_spread": None, "degenerate": None},
+    ]
+    cols = {k: [r[k] for r in rows] for k in GOOD}
+    v = evaluate(cols, NUS)
+    assert v.not_applicable.shape == v.fired.shape
+    assert v.not_applicable_list(0) == []
+    assert v.not_applicable_list(1) == ["high_abs_rel", "low_delta1"]
+    assert v.not_applicable_list(2) == ["high_abs_rel", "low_delta1", "scale_out_of_bounds", "shift_out_of_bounds"]
+    assert v.not_applicable_list(3) == ["low_overlap", "low_uv_spread", "degenerate_alignment"]
+    assert not (v.fired & v.not_applicable).any()  # a rule that does not apply never fires
+    assert v.reasons(2) == ["degenerate_alignment"]
+    assert v.not_applicable_counts()["high_abs_rel"] == 2
+
+
+def test_docs_filters_md_holds_the_generated_tables():
+    from labelgen.filters.rules import rules_markdown
+    from labelgen.thresholds import thresholds_markdown
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "filters.md").read_text()
+    assert rules_markdown() in doc, "docs/filters.md: paste labelgen.filters.rules.rules_markdown()"
+    assert thresholds_markdown() in doc, "docs/filters.md: paste labelgen.thresholds.thresholds_markdown()"
+
+
+# --------------------------------------------------------------------------------------------------
 # packaged defaults and config
 
 # DVGT's published values: abs_rel / delta1 / scale / shift / overlap / points / uv spread.
@@ -284,6 +372,14 @@ def test_user_filter_overrides_all_datasets_then_one():
         ({"overlap_min": math.nan}, "filter.overlap_min"),
         ({"delta1_min": 1.5}, "delta1_min"),
         ({"overlap_min": 101}, "overlap_min"),
+        ({"abs_rel_max": -0.5}, "'filter.abs_rel_max' = -0.5"),
+        ({"lidar_points_min": -3}, "'filter.lidar_points_min' = -3"),
+        ({"kitti": {"uv_spread_min": -1.0}}, "filter.kitti.uv_spread_min"),
+        ({"scale_min": -0.1}, "filter.scale_min"),
+        ({"nuscenes": {"abs_rel_max": math.nan}}, "filter.nuscenes.abs_rel_max"),
+        ({"overlap_min": math.inf}, "filter.overlap_min"),  # inf would reject every image
+        ({"abs_rel_max": -math.inf}, "filter.abs_rel_max"),
+        ({"exposure_max": 1.5}, "filter.exposure_max"),
     ],
 )
 def test_filter_config_errors_name_the_key(filter_table, needle):
@@ -301,6 +397,84 @@ def test_load_config_reports_the_file_and_the_key(tmp_path):
         load_config(p)
     p.write_text("[filter]\nabs_rel_max = inf\n")  # inf disables a bound
     assert thresholds_for(load_config(p).filter, "nuscenes")["abs_rel_max"] == math.inf
+
+
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("overlap_min", -math.inf),
+        ("delta1_min", -math.inf),
+        ("lidar_points_min", -math.inf),
+        ("scale_min", -math.inf),
+        ("scale_max", math.inf),
+        ("shift_min", -math.inf),
+        ("shift_max", math.inf),
+        ("exposure_max", math.inf),
+        ("sharpness_min", -math.inf),
+        ("shift_min", -20.0),  # shifts may be negative
+        ("lidar_points_min", 0),
+    ],
+)
+def test_infinities_disable_a_bound_and_valid_values_are_accepted(key, value):
+    t = thresholds_for(config_from_dict({"filter": {key: value}}).filter, "nuscenes")
+    assert t[key] == value
+    row = {**GOOD, "overlap": 0.0, "delta1": 0.0, "lidar_points": 0, "scale": 1e9, "shift": -1e9, "sharpness": 0.0}
+    if math.isinf(value):
+        rule = {"overlap_min": "low_overlap", "delta1_min": "low_delta1", "lidar_points_min": "few_lidar_points"}
+        if key in rule:  # the disabled bound never fires, even on the most extreme value
+            assert rule[key] not in verdict_row(row, t)["reasons"]
+
+
+def test_config_error_is_one_class_a_labelgen_error_and_a_value_error():
+    import labelgen.config
+    import labelgen.errors
+    import labelgen.thresholds
+
+    assert labelgen.config.ConfigError is labelgen.errors.ConfigError is labelgen.thresholds.ConfigError
+    assert issubclass(ConfigError, labelgen.errors.LabelgenError) and issubclass(ConfigError, ValueError)
+
+
+def test_thresholds_is_a_leaf_and_config_validates_without_an_import_guard():
+    import ast
+    import inspect
+    import sys
+
+    import labelgen.config
+    import labelgen.thresholds
+
+    tree = ast.parse(inspect.getsource(labelgen.thresholds))
+    imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    imported |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    labelgen_mods = {m for m in imported if m.split(".")[0] == "labelgen"}
+    assert labelgen_mods == {"labelgen.errors"}, labelgen_mods
+    allowed = sys.stdlib_module_names | {"numpy", "labelgen", "__future__", "tomli"}  # tomli: Python < 3.11
+    assert all(m.split(".")[0] in allowed for m in imported), imported
+    src = inspect.getsource(labelgen.config._validate_filter)
+    assert "ImportError" not in src and "import" not in src
+
+
+def test_dataset_tables_may_name_registered_datasets():
+    from labelgen.thresholds import known_datasets, normalise_filter_config, register_datasets
+
+    with pytest.raises(ConfigError, match="filter.argo_test"):
+        normalise_filter_config({"argo_test": {"overlap_min": 90}})
+    cfg = normalise_filter_config({"argo_test": {"overlap_min": 90}}, datasets=["argo_test"])
+    assert cfg["argo_test"]["overlap_min"] == 90 and cfg["argo_test"]["abs_rel_max"] == cfg["default"]["abs_rel_max"]
+    register_datasets(["argo_test2"])
+    assert "argo_test2" in known_datasets()
+    assert normalise_filter_config({"argo_test2": {"overlap_min": 91}})["argo_test2"]["overlap_min"] == 91
+    # every registered adapter may have a table (the config passes the adapter registry)
+    from labelgen.adapters import dataset_names
+
+    for name in dataset_names():
+        assert config_from_dict({"filter": {name: {"overlap_min": 50}}}).filter[name]["overlap_min"] == 50
+
+
+def test_a_normalised_table_is_still_checked():
+    cfg = normalise_filter_config({})
+    cfg["nuscenes"] = {**cfg["nuscenes"], "abs_rel_max": math.nan}
+    with pytest.raises(ConfigError, match="filter.nuscenes.abs_rel_max"):
+        thresholds_for(cfg, "nuscenes")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -341,8 +515,9 @@ def test_judge_fills_metric_and_verdict_columns_from_the_images():
 
 @pytest.fixture(scope="module")
 def injected_build(tmp_path_factory):
+    from labelgen.build import BuildRequest, run_build
     from labelgen.config import load_config
-    from labelgen.executors import BuildRequest, run_build
+    from labelgen.manifests.store import read_build
     from labelgen.synthetic import generate_world
 
     base = tmp_path_factory.mktemp("inj")
@@ -356,7 +531,7 @@ def injected_build(tmp_path_factory):
         version="v1.0-mini",
     )
     run_build(req, show_progress=False)
-    rows = [r for p in sorted((base / "labels" / "shards").glob("*.parquet")) for r in pq.read_table(p).to_pylist()]
+    rows = read_build(base / "labels").to_pylist()  # label columns joined with the verdicts
     injections = {i["image_path"]: i["pattern"] for i in json.loads((world / "truth" / "injections.json").read_text())}
     return base, rows, injections
 
@@ -395,5 +570,7 @@ def test_every_stored_row_matches_the_rules_applied_to_its_metric_columns(inject
 
 def _multi(base: Path) -> int:
     """Extra pattern counts from rejected rows that carry more than one pattern."""
-    rows = [r for p in (base / "labels" / "shards").glob("*.parquet") for r in pq.read_table(p).to_pylist()]
+    from labelgen.manifests.store import read_build
+
+    rows = read_build(base / "labels").to_pylist()
     return sum(max(0, len(r["patterns"]) - 1) for r in rows if not r["accepted"] and r["error"] is None)
