@@ -5,8 +5,9 @@ Public: :func:`judge` (called by :func:`labelgen.pipeline.label_image` for every
 Submodules: :mod:`labelgen.filters.metrics` (metric definitions), :mod:`labelgen.filters.rules`
 (the rule table, pattern mapping, evaluation), ``defaults.toml`` (packaged
 per-dataset thresholds, read by :mod:`labelgen.thresholds`, which owns the ``[filter]`` schema),
-:mod:`labelgen.filters.calibrate` (percentile thresholds from a build, ``labelgen calibrate``),
-:mod:`labelgen.filters.refilter` (``labelgen build --refilter``).
+:mod:`labelgen.filters.calibrate` (percentile thresholds from a build, ``labelgen calibrate``;
+the command is :mod:`labelgen.filters.cli`). Re-judging a build from its stored metrics
+(``labelgen build --refilter``) is :mod:`labelgen.rejudge`. ``docs/filters.md`` describes it all.
 
 The filter is dataset-agnostic: it sees only the metrics and the thresholds of the row's dataset.
 """
