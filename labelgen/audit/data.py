@@ -372,7 +372,8 @@ class AuditContext:
     title: str
     datasets: list[str]
     model: str
-    config_sha256: str
+    config_sha256: str  # the label hash (config_sha256 of older builds)
+    verdict_sha256: str
     when: str
     by: str
     warnings: list[str]
@@ -653,7 +654,8 @@ def build_context(out: Path | str, examples: int = 3, by: str = "camera", progre
         title=f"labelgen audit: {out.name or out}",
         datasets=datasets,
         model=" ".join(str(model.get(k)) for k in ("backend", "name", "file") if model.get(k)) or "-",
-        config_sha256=str(manifest.get("config_sha256") or "-"),
+        config_sha256=str(manifest.get("label_sha256") or manifest.get("config_sha256") or "-"),
+        verdict_sha256=str(manifest.get("verdict_sha256") or "-"),
         when=time.strftime("%Y-%m-%d %H:%M"),
         by=by,
         warnings=warnings,

@@ -233,7 +233,8 @@ def render_html(ctx: AuditContext, fig: Figures) -> str:
         f"<title>{_e(ctx.title)}</title><style>{_CSS}</style></head><body>",
         f"<h1>{_e(ctx.title)}</h1>",
         f"<p>Build <code>{_e(ctx.out)}</code> &middot; dataset {_e(', '.join(ctx.datasets))} &middot; model "
-        f"{_e(ctx.model)} &middot; config {_e(ctx.config_sha256[:12])} &middot; audited {_e(ctx.when)}</p>",
+        f"{_e(ctx.model)} &middot; labels {_e(ctx.config_sha256[:12])} &middot; verdicts "
+        f"{_e(ctx.verdict_sha256[:12])} &middot; audited {_e(ctx.when)}</p>",
     ]
     parts += [f"<p class=warn>{_e(w)}</p>" for w in ctx.warnings]
     parts += _totals(ctx)
