@@ -2,6 +2,9 @@
 
 Usage: .venv/bin/python bench/audit_scale.py [--rows 10000] [--rows-per-shard 120] [--work /tmp/audit-scale]
 
+Without ``--work`` everything goes to a temporary folder removed at the end; with it, the demo
+build is reused by later runs.
+
 The demo build (synthetic world, sim model) is labelled once; its rows (label columns joined with
 their verdicts) are then replicated into new scenes with new ids (metrics jittered by ~1% so
 histograms are not spikes; verdicts, depth blobs and images unchanged), each written as the build
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -94,12 +98,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=10_000)
     ap.add_argument("--rows-per-shard", type=int, default=120)
-    ap.add_argument("--work", type=Path, default=Path("/tmp/labelgen-audit-scale"))
+    ap.add_argument(
+        "--work", type=Path, default=None, help="work folder, reused across runs (default: a temporary one)"
+    )
     args = ap.parse_args()
     from labelgen.audit.report import run_audit
     from labelgen.audit.verify import verify_build
 
     t0 = time.perf_counter()
+    tmp = None
+    if args.work is None:  # a private folder: concurrent runs must not share (and delete) one
+        tmp = tempfile.TemporaryDirectory(prefix="labelgen-audit-scale-")
+        args.work = Path(tmp.name)
     src = demo_build(args.work)
     t_demo = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -121,6 +131,8 @@ def main() -> None:
     print(f"{'command':40s} {'wall s':>8s} {'rows/s':>9s} {'ok':>4s}")
     for label, dt, ok in results:
         print(f"{label:40s} {dt:8.2f} {rows / dt:9.0f} {str(ok):>4s}")
+    if tmp is not None:
+        tmp.cleanup()
 
 
 if __name__ == "__main__":
