@@ -30,8 +30,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from labelgen.filters.metrics import METRIC_NAMES
 from labelgen.filters.rules import PATTERN_NAMES, RULES, RULES_TABLE, SIGNALS_TABLE, Rule
+from labelgen.manifests.schema import METRIC_NAMES
 
 __all__ = [
     "load_rows",

@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from labelgen.geometry import SparseDepth
+from labelgen.manifests.schema import METRIC_NAMES  # the metric columns, in schema order (one list)
 
 __all__ = [
     "REFERENCE_WIDTH",
@@ -53,8 +54,6 @@ __all__ = [
 REFERENCE_WIDTH = 512
 EXPOSURE_LOW = 5
 EXPOSURE_HIGH = 250
-# The metric columns of a shard row, in schema order, plus the alignment's scale and shift.
-METRIC_NAMES = ("overlap", "abs_rel", "delta1", "lidar_points", "uv_spread", "exposure", "sharpness")
 
 
 def overlap(mask: np.ndarray, lidar_depth: np.ndarray | SparseDepth) -> float | None:

@@ -43,7 +43,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from labelgen.filters.metrics import METRIC_NAMES
+from labelgen.manifests.schema import METRIC_NAMES
 from labelgen.thresholds import (
     ATTRIBUTION_KEYS,
     REJECT_KEYS,
