@@ -223,6 +223,9 @@ def _prepare(
     """Read and project one camera; returns a PendingImage, or a finished error record."""
     settings = SceneSettings.from_config(settings)
     rec = _base_record(scene, frame, camera)
+    if camera.error:  # bad calibration/pose record: an error row (its geometry is the identity placeholder)
+        rec.error = camera.error
+        return rec
     if lidar_error is not None:
         rec.error = lidar_error
         return rec

@@ -15,6 +15,7 @@ Conventions (the whole code base follows them):
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -34,6 +35,15 @@ class Camera:
     :func:`labelgen.geometry.project_points` returns them (e.g. Waymo's rolling-shutter model,
     where each pixel row/column has its own capture time). Unprojection of labels keeps using
     ``K``, ``distortion`` and the single pose ``T_world_ego``.
+
+    ``error``: why this camera cannot be labelled (a bad calibration or pose record: the message
+    names the file and record). The pipeline turns such a camera into an error row without reading
+    its image. The geometry of an errored camera is a **placeholder**: ``K`` = identity (3x3),
+    ``T_ego_cam`` = ``T_world_ego`` = identity (4x4), ``distortion`` = ``projector`` = ``None``, so no
+    NaN/invalid matrix ever reaches a shard. As a safety net, a camera built with non-finite
+    ``K``/``T_ego_cam``/``T_world_ego``/``distortion``, a ``K`` that is not 3x3 or has ``fx <= 0`` /
+    ``fy <= 0``, or a transform that is not 4x4, gets such an ``error`` (and the placeholders) by
+    itself; adapters validate earlier, with better messages (:mod:`labelgen.adapters.validate`).
     """
 
     name: str
@@ -48,6 +58,22 @@ class Camera:
     distortion: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
     projector: Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None
+    error: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.error is None:
+            problem = _camera_geometry_problem(self)
+            if problem is not None:
+                self.error = (
+                    f"{self.image_path}: camera {self.name}: {problem}; the row's geometry columns are placeholders "
+                    "(identity)"
+                )
+        if self.error is not None:
+            self.K = np.eye(3)
+            self.T_ego_cam = np.eye(4)
+            self.T_world_ego = np.eye(4)
+            self.distortion = None
+            self.projector = None
 
     @property
     def T_world_cam(self) -> np.ndarray:
@@ -68,6 +94,12 @@ class Frame:
     keyframe/LiDAR timestamp they have. ``None`` only when the adapter cannot know it (e.g. broken
     pose records; ``warnings`` then says why and ``load_points`` raises). ``warnings`` lists
     per-frame oddities found while reading the metadata (one line each) that do not stop labelling.
+
+    ``error``: why the frame's LiDAR/ego pose cannot be used (a bad pose record; the message names
+    the file and record). Then ``T_world_ego`` is the identity (a finite placeholder) and
+    ``load_points`` raises a :class:`~labelgen.adapters.DatasetError` with that message, so every
+    row of the frame carries it. A frame built with a non-finite ``T_world_ego`` gets such an
+    ``error`` by itself (safety net; adapters validate earlier with better messages).
     """
 
     scene: str
@@ -78,6 +110,7 @@ class Frame:
     T_world_ego: np.ndarray | None
     warnings: list[str] = field(default_factory=list)
     meta: dict = field(default_factory=dict)
+    error: str | None = None
 
     def __post_init__(self) -> None:
         if self.T_world_ego is not None:
@@ -85,14 +118,60 @@ class Frame:
             if T.shape != (4, 4):
                 raise ValueError(f"Frame.T_world_ego must be a 4x4 matrix, got shape {T.shape}")
             self.T_world_ego = T
+            if self.error is None and not np.all(np.isfinite(T)):
+                self.error = f"scene {self.scene} frame {self.index}: the frame's ego pose (T_world_ego) is not finite"
+        if self.error is not None:
+            self.T_world_ego = np.eye(4)
+            self.load_points = functools.partial(_raise_frame_error, self.error)
 
 
 @dataclass(frozen=True)
 class Scene:
-    """A scene id with its dataset and split; frames come from ``adapter.frames(scene.id)``."""
+    """A scene id with its dataset and split; frames come from ``adapter.frames(scene.id)``.
+
+    ``num_frames`` / ``num_images``: counts after subsampling, when cheap to know (else ``None``).
+    ``skipped_frames``: native frames of the scene that the subsampling (``rate_hz`` / ``stride``)
+    leaves out, when cheap to know (else ``None``); the build summary prints their sum.
+    """
 
     id: str
     dataset: str
     split: str
     num_frames: int | None = None
     num_images: int | None = None
+    skipped_frames: int | None = None
+
+
+def _camera_geometry_problem(camera: Camera) -> str | None:
+    """What makes a camera's geometry unusable (shape, finiteness, focal lengths), or None."""
+    checks = (
+        ("K", camera.K, (3, 3)),
+        ("T_ego_cam", camera.T_ego_cam, (4, 4)),
+        ("T_world_ego", camera.T_world_ego, (4, 4)),
+    )
+    for what, value, shape in checks:
+        try:
+            a = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            return f"{what} is not a numeric matrix"
+        if a.shape != shape:
+            return f"{what} has shape {a.shape}, expected {shape}"
+        if not np.all(np.isfinite(a)):
+            return f"{what} is not finite"
+    K = np.asarray(camera.K, dtype=np.float64)
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        return f"intrinsics have fx={K[0, 0]:g}, fy={K[1, 1]:g}; expected positive focal lengths"
+    if camera.distortion is not None:
+        try:
+            d = np.asarray(camera.distortion, dtype=np.float64)
+        except (TypeError, ValueError):
+            return "distortion is not numeric"
+        if not np.all(np.isfinite(d)):
+            return "distortion is not finite"
+    return None
+
+
+def _raise_frame_error(message: str) -> np.ndarray:
+    from labelgen.adapters import DatasetError  # here: labelgen.adapters imports this module
+
+    raise DatasetError(message)

@@ -346,7 +346,7 @@ def test_frame_pose_is_the_ego_pose_of_the_keyframe_lidar(fixture_root) -> None:
         assert frame.warnings == []
 
 
-def test_broken_keyframe_ego_pose_leaves_no_frame_pose_and_a_warning(fixture_root) -> None:
+def test_broken_keyframe_ego_pose_is_a_frame_error_with_an_identity_placeholder_pose(fixture_root) -> None:
     root, _ = fixture_root
     path = root / "v1.0-mini" / "sample_data.json"
     records = json.loads(path.read_text())
@@ -355,9 +355,9 @@ def test_broken_keyframe_ego_pose_leaves_no_frame_pose_and_a_warning(fixture_roo
             rec["ego_pose_token"] = "no-such-pose"
     path.write_text(json.dumps(records))
     f0, f1, _ = NuScenesAdapter(root).frames("scene-0001")
-    assert f0.T_world_ego is not None
-    assert f1.T_world_ego is None
-    assert f1.warnings == ["LIDAR_TOP sample_data lidar_key1: ego_pose record missing or malformed"]
+    assert f0.T_world_ego is not None and f0.error is None
+    np.testing.assert_array_equal(f1.T_world_ego, np.eye(4))  # finite placeholder, never None/NaN
+    assert "ego_pose.json: no record with token 'no-such-pose'" in f1.error and "lidar_key1" in f1.error
     with pytest.raises(DatasetError, match="no-such-pose"):
         f1.load_points()
 
@@ -394,8 +394,9 @@ def test_options_from_cli_strings_and_effective_options(fixture_root) -> None:
     root, _ = fixture_root
     assert make_options("nuscenes", {"sweeps": "3", "remove_close_m": "0.5"}) == NuScenesAdapter.Options(3, 0.5)
     adapter = _adapter(root, sweeps="2")
-    assert adapter.sweeps == 2 and adapter.effective_options() == {"sweeps": 2, "remove_close_m": 1.0}
-    assert NuScenesAdapter(root).effective_options() == {"sweeps": 0, "remove_close_m": 1.0}
+    assert adapter.sweeps == 2
+    assert adapter.effective_options() == {"sweeps": 2, "remove_close_m": 1.0, "rate_hz": 2.0}
+    assert NuScenesAdapter(root).effective_options() == {"sweeps": 0, "remove_close_m": 1.0, "rate_hz": 2.0}
     with pytest.raises(TypeError, match="open_adapter"):
         NuScenesAdapter(root, options={"sweeps": 2})
 

@@ -13,8 +13,9 @@ Public:
 * :class:`DatasetError`, :class:`IdentityDigest`, :func:`file_sha256`, :func:`cache_dir`,
   :func:`resolve_inside`, :func:`parse_stride`.
 
-An adapter turns a dataset folder into :class:`labelgen.types.Scene` ids and 2 Hz
-:class:`labelgen.types.Frame` objects in labelgen's conventions (OpenCV camera frame,
+An adapter turns a dataset folder into :class:`labelgen.types.Scene` ids and
+:class:`labelgen.types.Frame` objects subsampled to ``rate_hz`` (default 2 Hz, see
+:mod:`labelgen.adapters.sampling`) in labelgen's conventions (OpenCV camera frame,
 ``Camera.T_world_ego`` at the camera timestamp, ``Frame.T_world_ego`` at the LiDAR/keyframe
 timestamp, LiDAR in the world frame). Dataset quirks never leak past the adapter. Adapter modules
 are imported lazily (the registry knows their module path) so ``labelgen datasets`` stays fast.
@@ -25,7 +26,8 @@ Options: each adapter class has ``Options``, a frozen dataclass whose fields are
 types: ``int``, ``float``, ``bool``, ``str``, ``Literal["a", "b"]``, ``tuple[int, ...]``,
 ``tuple[str, ...]`` and any of them ``| None``. :func:`make_options` converts raw values (CLI
 strings such as ``"5"``, ``"true"``, ``"1,2"`` or JSON values) to those types and refuses unknown
-keys and bad values with a one-line :class:`DatasetError`.
+keys and bad values with a one-line :class:`DatasetError`; ``stride`` and ``rate_hz`` given together are
+refused too. Geometry read from the files is validated with :mod:`labelgen.adapters.validate`.
 """
 
 from __future__ import annotations
@@ -290,7 +292,18 @@ def make_options(cls_or_name: type[Adapter] | str, raw: Mapping[str, Any] | None
             values[key] = _convert(tp, f.metadata, value)
         except _BadValue:
             raise DatasetError(f"{dataset} option {key}={value!r}: expected {_expected(tp, f.metadata)}") from None
+    for a, b in _EXCLUSIVE_OPTIONS:
+        if values.get(a) is not None and b in values:
+            raise DatasetError(
+                f"{dataset} options {a}={raw[a]!r} and {b}={raw[b]!r} exclude each other; give only one "
+                f"(see `labelgen datasets`)"
+            )
     return options_cls(**values)
+
+
+# Pairs of options that must not both be given explicitly (the first one not None): ``stride``
+# (every stride-th native frame, kept for compatibility) and ``rate_hz`` (subsampling by time).
+_EXCLUSIVE_OPTIONS: tuple[tuple[str, str], ...] = (("stride", "rate_hz"),)
 
 
 def _check_options(dataset: str, options: Any) -> None:
@@ -499,6 +512,9 @@ class Adapter(ABC):
                 "for raw values"
             )
         _check_options(self.name, options)
+        from labelgen.adapters.sampling import check_exclusive  # here: sampling imports this module
+
+        check_exclusive(self.name, options)
         self.options = options
         self._identity: dict[str, Any] | None = None
         if not self.root.is_dir():

@@ -9,8 +9,11 @@ What it produces:
 
 * One :class:`~labelgen.types.Scene` per ``scene`` record: ``id`` = scene name, ``split`` = the
   table folder (``v1.0-mini``, ``v1.0-trainval``...), ``num_frames`` = ``nbr_samples``.
-* One :class:`~labelgen.types.Frame` per keyframe ``sample`` (2 Hz), reached from
-  ``first_sample_token`` through ``next``. Cameras: every keyframe camera sample_data of the
+* One :class:`~labelgen.types.Frame` per keyframe ``sample`` (~2 Hz), reached from
+  ``first_sample_token`` through ``next``, subsampled by time with ``rate_hz``
+  (:mod:`labelgen.adapters.sampling`; the default 2.0 keeps every keyframe, 1.0 every other one);
+  ``Frame.index`` counts the kept keyframes. Two scene records with the same name are an error
+  naming ``scene.json`` (the name is the scene id). Cameras: every keyframe camera sample_data of the
   sample, in the devkit order CAM_FRONT_LEFT, CAM_FRONT, CAM_FRONT_RIGHT, CAM_BACK_LEFT,
   CAM_BACK, CAM_BACK_RIGHT, then any other camera channel sorted by name.
 * ``T_ego_cam`` from the camera's ``calibrated_sensor``; ``T_world_ego`` from the ego_pose of the
@@ -31,11 +34,19 @@ is left untouched, so that it equals the input of the devkit's ``map_pointcloud_
 vehicle's own returns in front of each camera anyway). Note the devkit's multisweep loader also
 applies it to the keyframe; this adapter deliberately does not.
 
-Options (:class:`NuScenesAdapter.Options`): ``sweeps``, ``remove_close_m``. Data identity: the
-content of every ``*.json`` table of the version folder.
+Geometry is validated where it is read (:mod:`labelgen.adapters.validate`): a camera whose
+``calibrated_sensor`` (unit quaternion, finite translation, ``camera_intrinsic`` with positive
+focal lengths) or ``ego_pose`` record is missing or invalid gets ``Camera.error`` naming the table
+file and record (its row is an error row; the other cameras are labelled); an invalid or missing
+keyframe LiDAR ego pose gives ``Frame.error`` (identity placeholder pose; every row of the frame
+carries the error). A 0-byte ``.pcd.bin`` is an error naming the file; non-finite points are dropped.
+
+Options (:class:`NuScenesAdapter.Options`): ``rate_hz``, ``sweeps``, ``remove_close_m``. Data
+identity: the content of every ``*.json`` table of the version folder.
 
 Tables are parsed once per adapter instance and indexed by token; listing scenes reads only
-``scene.json`` and ``sensor.json``. Sensor blobs are read lazily (``Frame.load_points``, ``Camera.read_bytes``), so
+``scene.json`` and ``sensor.json`` (plus ``sample.json`` for the kept-frame counts when ``rate_hz``
+is finite). Sensor blobs are read lazily (``Frame.load_points``, ``Camera.read_bytes``), so
 a missing or truncated file is a per-frame / per-image :class:`DatasetError`, not a failure to
 enumerate the scene.
 """
@@ -51,7 +62,9 @@ from typing import ClassVar
 import numpy as np
 
 from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register, resolve_inside
-from labelgen.geometry import make_T, quat_to_rot, transform_points
+from labelgen.adapters import validate as check
+from labelgen.adapters.sampling import keeps_all, rate_option, select_by_rate
+from labelgen.geometry import make_T, transform_points
 from labelgen.types import Camera, Frame, Scene
 
 __all__ = ["NuScenesAdapter", "DEVKIT_CAMERA_ORDER", "LIDAR_CHANNEL"]
@@ -91,16 +104,13 @@ _TABLE_FIELDS: dict[str, tuple[str, ...]] = {
 }
 
 
-def _pose(record: dict, table: str) -> np.ndarray:
-    """4x4 transform of a calibrated_sensor / ego_pose record (rotation (w,x,y,z), translation)."""
-    try:
-        R = quat_to_rot(np.asarray(record["rotation"], dtype=np.float64).reshape(4))
-        t = np.asarray(record["translation"], dtype=np.float64).reshape(3)
-    except (ValueError, TypeError) as e:
-        raise DatasetError(
-            f"{table}.json record {record.get('token')!r}: rotation must be 4 numbers (w, x, y, z) and "
-            f"translation 3 numbers ({e})"
-        ) from e
+def _pose(record: dict, path: Path) -> np.ndarray:
+    """4x4 transform of a calibrated_sensor / ego_pose record (rotation (w,x,y,z), translation) of
+    the table file ``path``; a :class:`~labelgen.adapters.validate.GeometryError` naming the file and
+    the record when the quaternion is not a unit quaternion or a number is not finite."""
+    where = f"{path}: record {record.get('token')!r}"
+    R = check.quat_rotation(record["rotation"], where, "rotation (w, x, y, z)")
+    t = check.translation(record["translation"], where)
     return make_T(R, t)
 
 
@@ -128,6 +138,7 @@ class NuScenesAdapter(Adapter):
             "(0 disables; the keyframe sweep never gets it)",
             min=0.0,
         )
+        rate_hz: float = rate_option("applied to the ~2 Hz keyframes (samples), which 2.0 all keeps")
 
     def __init__(
         self, root: str | Path, version: str | None = None, split: str | None = None, options: Options | None = None
@@ -138,6 +149,7 @@ class NuScenesAdapter(Adapter):
             raise DatasetError(f"nuScenes version {version!r} is not a v1.0-* table folder name (e.g. v1.0-mini)")
         self.version: str = version
         self.sweeps: int = self.options.sweeps
+        self.rate_hz: float = self.options.rate_hz
         self.remove_close_m: float = self.options.remove_close_m
         self.table_dir = self.root / version
         # Fail early, before any parsing, if a table is missing: the usual mistake is a wrong --root.
@@ -230,8 +242,35 @@ class NuScenesAdapter(Adapter):
 
     def _scenes_by_name(self) -> dict[str, dict]:
         if self._scene_by_name is None:
-            self._scene_by_name = {rec["name"]: rec for rec in self._table("scene").values()}
+            by_name: dict[str, dict] = {}
+            for rec in self._table("scene").values():
+                if rec["name"] in by_name:
+                    raise DatasetError(
+                        f"{self._table_path('scene')}: two scene records are named {rec['name']!r} (tokens "
+                        f"{by_name[rec['name']]['token']} and {rec['token']}); scene names are the scene ids and "
+                        "must be unique: fix the table"
+                    )
+                by_name[rec["name"]] = rec
+            self._scene_by_name = by_name
         return self._scene_by_name
+
+    def _sample_chain(self, scene_id: str, scene: dict) -> list[dict]:
+        """The scene's samples (keyframes) in ``next`` order, from ``first_sample_token``."""
+        token = scene["first_sample_token"]
+        seen: set[str] = set()
+        chain = []
+        while token:
+            if token in seen:
+                raise DatasetError(f"{self.table_dir / 'sample.json'}: scene {scene_id} has a cycle at sample {token}")
+            seen.add(token)
+            sample = self._get("sample", token, f"scene {scene_id}")
+            chain.append(sample)
+            token = sample["next"]
+        return chain
+
+    def _kept(self, chain: list[dict]) -> list[dict]:
+        """The samples kept at ``rate_hz`` (all of them for ~2 Hz keyframes at the default)."""
+        return [chain[i] for i in select_by_rate([int(s["timestamp"]) for s in chain], self.rate_hz)]
 
     # ----------------------------------------------------------------------------------------
     # Public API
@@ -241,8 +280,25 @@ class NuScenesAdapter(Adapter):
         cams = self._camera_count_hint()
         out = []
         for rec in self._scenes_by_name().values():
-            n = int(rec["nbr_samples"])
-            out.append(Scene(id=rec["name"], dataset=self.name, split=self.version, num_frames=n, num_images=n * cams))
+            n: int | None = int(rec["nbr_samples"])
+            skipped: int | None = 0
+            if not keeps_all(self.rate_hz):  # subsampling by time needs the keyframe timestamps
+                try:
+                    chain = self._sample_chain(rec["name"], rec)
+                    n = len(self._kept(chain))
+                    skipped = len(chain) - n
+                except DatasetError:  # frames() reports the broken chain for this scene
+                    n = skipped = None
+            out.append(
+                Scene(
+                    id=rec["name"],
+                    dataset=self.name,
+                    split=self.version,
+                    num_frames=n,
+                    num_images=None if n is None else n * cams,
+                    skipped_frames=skipped,
+                )
+            )
         return out
 
     def _camera_count_hint(self) -> int:
@@ -255,35 +311,31 @@ class NuScenesAdapter(Adapter):
         return [c for c in DEVKIT_CAMERA_ORDER if c in present] + sorted(present - set(DEVKIT_CAMERA_ORDER))
 
     def frames(self, scene_id: str) -> Iterator[Frame]:
-        """Keyframes of ``scene_id`` (2 Hz) in time order, following ``first_sample_token``/``next``."""
+        """Keyframes of ``scene_id`` in time order (following ``first_sample_token``/``next``), subsampled
+        to ``rate_hz`` (the default keeps every ~2 Hz keyframe); ``Frame.index`` counts kept frames."""
         scenes = self._scenes_by_name()
         if scene_id not in scenes:
             raise DatasetError(
                 f"scene {scene_id!r} not in {self.table_dir / 'scene.json'} ({len(scenes)} scenes, e.g. "
                 f"{', '.join(list(scenes)[:3])})"
             )
-        scene = scenes[scene_id]
         channels = self.camera_channels()
         data_index = self._sample_data_index()
-        token = scene["first_sample_token"]
-        seen: set[str] = set()
-        index = 0
-        while token:
-            if token in seen:
-                raise DatasetError(f"{self.table_dir / 'sample.json'}: scene {scene_id} has a cycle at sample {token}")
-            seen.add(token)
-            sample = self._get("sample", token, f"scene {scene_id}")
+        for table in ("calibrated_sensor", "ego_pose"):  # a malformed table fails the scene, not one camera
+            self._table(table)
+        for index, sample in enumerate(self._kept(self._sample_chain(scene_id, scenes[scene_id]))):
+            token = sample["token"]
             data = data_index.get(token, {})
             cameras = [self._camera(ch, data[ch]) for ch in channels if ch in data]
             lidar_token = data.get(LIDAR_CHANNEL)
-            warnings: list[str] = []
-            T_world_ego = None
+            T_world_ego, error = None, None
             if lidar_token is None:
-                warnings.append(f"sample {token} has no keyframe {LIDAR_CHANNEL}: no frame ego pose, no LiDAR")
+                error = (
+                    f"{self.table_dir / 'sample_data.json'}: sample {token} has no keyframe {LIDAR_CHANNEL} "
+                    "sample_data: no frame ego pose, no LiDAR"
+                )
             else:
-                T_world_ego = self._lidar_ego_pose(lidar_token)
-                if T_world_ego is None:
-                    warnings.append(f"{LIDAR_CHANNEL} sample_data {lidar_token}: ego_pose record missing or malformed")
+                T_world_ego, error = self._lidar_ego_pose(lidar_token)
             yield Frame(
                 scene=scene_id,
                 index=index,
@@ -291,23 +343,21 @@ class NuScenesAdapter(Adapter):
                 cameras=cameras,
                 load_points=self._points_loader(lidar_token, token),
                 T_world_ego=T_world_ego,
-                warnings=warnings,
                 meta={"sample_token": token, "lidar_token": lidar_token, "sweeps": self.sweeps},
+                error=error,
             )
-            index += 1
-            token = sample["next"]
 
-    def _lidar_ego_pose(self, lidar_token: str) -> np.ndarray | None:
-        """The keyframe's ego pose (at the LiDAR timestamp), the frame pose readers use as reference.
-
-        ``None`` when its records are broken: that frame's LiDAR load then fails with the message
-        naming the file, so the error is reported in the rows rather than failing the whole scene.
-        """
+    def _lidar_ego_pose(self, lidar_token: str) -> tuple[np.ndarray | None, str | None]:
+        """The keyframe's ego pose (at the LiDAR timestamp), the frame pose readers use as reference,
+        or ``(None, error)`` when its records are missing or invalid: the frame then carries the
+        error (identity placeholder pose, ``load_points`` raises it), so the error is reported in the
+        frame's rows rather than failing the whole scene."""
         try:
             sd = self._get("sample_data", lidar_token, "keyframe ego pose")
-            return _pose(self._get("ego_pose", sd["ego_pose_token"], f"sample_data {lidar_token}"), "ego_pose")
-        except (DatasetError, KeyError):
-            return None
+            ep = self._get("ego_pose", sd["ego_pose_token"], f"{LIDAR_CHANNEL} sample_data {lidar_token}")
+            return _pose(ep, self.table_dir / "ego_pose.json"), None
+        except DatasetError as exc:
+            return None, f"{exc} (the ego pose of keyframe {LIDAR_CHANNEL} sample_data {lidar_token})"
 
     def lidar_points(self, lidar_token: str) -> tuple[np.ndarray, np.ndarray]:
         """World-frame points (N, 3) float64 and time lag (N,) int64 µs of a LiDAR sample_data.
@@ -328,7 +378,7 @@ class NuScenesAdapter(Adapter):
             cs = self._get("calibrated_sensor", sd["calibrated_sensor_token"], f"sample_data {sd['token']}")
             ep = self._get("ego_pose", sd["ego_pose_token"], f"sample_data {sd['token']}")
             # One fused float64 transform per sweep: world <- ego(t_sweep) <- sensor.
-            T = _pose(ep, "ego_pose") @ _pose(cs, "calibrated_sensor")
+            T = _pose(ep, self.table_dir / "ego_pose.json") @ _pose(cs, self.table_dir / "calibrated_sensor.json")
             clouds.append(transform_points(T, pts))
             lags.append(np.full(len(pts), t_ref - int(sd["timestamp"]), dtype=np.int64))
             if not sd["prev"]:
@@ -356,6 +406,11 @@ class NuScenesAdapter(Adapter):
             ) from None
         except OSError as e:
             raise DatasetError(f"{path}: cannot read LiDAR file ({e})") from e
+        if not raw:
+            raise DatasetError(
+                f"{path}: LiDAR file is empty (0 bytes; sample_data {sd['token']}); re-extract the nuScenes "
+                f"{'samples' if sd['is_key_frame'] else 'sweeps'}/ archive"
+            )
         if len(raw) % _BYTES_PER_POINT:
             raise DatasetError(
                 f"{path}: {len(raw)} bytes is not a multiple of {_BYTES_PER_POINT}; a nuScenes .pcd.bin holds "
@@ -363,7 +418,7 @@ class NuScenesAdapter(Adapter):
                 f"not a nuScenes LiDAR sweep, re-download it"
             )
         pts = np.frombuffer(raw, dtype="<f4").reshape(-1, _FLOATS_PER_POINT)
-        return pts[:, :3].astype(np.float64)
+        return check.finite_points(pts[:, :3].astype(np.float64))
 
     def _points_loader(self, lidar_token: str | None, sample_token: str) -> Callable[[], np.ndarray]:
         def load() -> np.ndarray:
@@ -377,29 +432,36 @@ class NuScenesAdapter(Adapter):
         return load
 
     def _camera(self, channel: str, sd_token: str) -> Camera:
+        """The camera of one keyframe sample_data; a missing or invalid calibrated_sensor / ego_pose
+        record becomes ``Camera.error`` (this camera's row is an error row, the others are labelled)."""
         sd = self._get("sample_data", sd_token, f"camera {channel}")
         where = f"sample_data {sd_token}"
-        cs = self._get("calibrated_sensor", sd["calibrated_sensor_token"], where)
-        ep = self._get("ego_pose", sd["ego_pose_token"], where)
+        error = None
+        K, T_ego_cam, T_world_ego = np.eye(3), np.eye(4), np.eye(4)
         try:
-            K = np.asarray(cs["camera_intrinsic"], dtype=np.float64).reshape(3, 3)
-        except (ValueError, TypeError) as e:
-            raise DatasetError(
-                f"{self.table_dir / 'calibrated_sensor.json'}: record {cs['token']} ({channel}) camera_intrinsic "
-                f"is not a 3x3 matrix: {cs['camera_intrinsic']!r}"
-            ) from e
+            cs = self._get("calibrated_sensor", sd["calibrated_sensor_token"], where)
+            cs_path = self.table_dir / "calibrated_sensor.json"
+            K = check.intrinsics(
+                cs["camera_intrinsic"], f"{cs_path}: record {cs['token']!r} ({channel})", "camera_intrinsic"
+            )
+            T_ego_cam = _pose(cs, cs_path)
+            ep = self._get("ego_pose", sd["ego_pose_token"], where)
+            T_world_ego = _pose(ep, self.table_dir / "ego_pose.json")
+        except DatasetError as exc:
+            error = f"{exc} (camera {channel}, {where}); the row's geometry columns are placeholders (identity)"
         return Camera(
             name=channel,
             image_path=sd["filename"],
             width=int(sd["width"]),
             height=int(sd["height"]),
             K=K,
-            T_ego_cam=_pose(cs, "calibrated_sensor"),
-            T_world_ego=_pose(ep, "ego_pose"),
+            T_ego_cam=T_ego_cam,
+            T_world_ego=T_world_ego,
             timestamp_us=int(sd["timestamp"]),
             read_bytes=self._bytes_reader(sd),
             distortion=None,
             meta={"sample_data_token": sd_token},
+            error=error,
         )
 
     def _bytes_reader(self, sd: dict) -> Callable[[], bytes]:
