@@ -242,7 +242,8 @@ def _stage_pass(scene, frames, model, cfg):
             lid = project_lidar(points, cam, settings.projection)  # the kernel's sparse pixels
             t3 = clock()
             rec = _base_record(scene, frame, cam)
-            rec.lidar_depth = encode_depth_png16(lid.to_dense(), sparse=True)
+            with lid.dense_scratch() as dense:  # as the pipeline does
+                rec.lidar_depth = encode_depth_png16(dense, sparse=True)
             t4 = clock()
             t["read"] += t1 - t0
             t["decode"] += t2 - t1

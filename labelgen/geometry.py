@@ -27,9 +27,11 @@ world -> camera transform elementwise in the kernel's order, so both give identi
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import threading
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -446,25 +448,50 @@ class SparseDepth:
         return np.take(image.reshape(self.width * self.height, *image.shape[2:]), self.lin, axis=0)
 
     def to_dense(self) -> np.ndarray:
+        """A new (height, width) float32 image, 0 = none."""
         flat = np.zeros(self.width * self.height, dtype=np.float32)
         flat[self.lin] = self.depth
         return flat.reshape(self.height, self.width)
 
+    @contextlib.contextmanager
+    def dense_scratch(self) -> Iterator[np.ndarray]:
+        """The dense image (as :meth:`to_dense`) in a per-thread buffer, valid inside the ``with``
+        block only (read it, never keep it): for a consumer that reads the image once, such as
+        the PNG encoder. A fresh multi-MB array per image costs page faults and allocator churn
+        that, measured at 1600x900, exceed the cost of filling it; the buffer is zeroed again at
+        the same pixels on exit. Nested use on one thread falls back to :meth:`to_dense`."""
+        busy = getattr(_SCRATCH, "dense_busy", None)
+        if busy is None:
+            busy = _SCRATCH.dense_busy = set()
+        key = (self.width, self.height)
+        if key in busy:
+            yield self.to_dense()
+            return
+        flat = _lookup_image(self.width, self.height, "dense")
+        busy.add(key)
+        try:
+            flat[self.lin] = self.depth
+            yield flat.reshape(self.height, self.width)
+        finally:
+            flat[self.lin] = 0
+            busy.discard(key)
 
-def _lookup_image(width: int, height: int) -> np.ndarray:
+
+def _lookup_image(width: int, height: int, purpose: str = "lookup") -> np.ndarray:
     """A per-thread, all-zero flat float32 image of this size, reused across calls.
 
     See-through removal needs random access to the z-buffer by pixel. A fresh multi-MB array
     costs a page fault per 4 KiB on first touch, which is most of the time of this stage; the
-    callers restore the zeros after use, so the buffer is clean between calls.
+    callers restore the zeros after use, so the buffer is clean between calls. ``purpose``
+    keeps users that may overlap (see-through removal, :meth:`SparseDepth.dense_scratch`) apart.
     """
-    key = (width, height)
+    key = (purpose, width, height)
     bufs = getattr(_SCRATCH, "lookup", None)
     if bufs is None:
         bufs = _SCRATCH.lookup = {}
     buf = bufs.get(key)
     if buf is None:
-        if len(bufs) >= 4:  # a few camera sizes per dataset; never grow without bound
+        if len(bufs) >= 8:  # a few camera sizes per dataset and purpose; never grow without bound
             bufs.clear()
         buf = bufs[key] = np.zeros(width * height, dtype=np.float32)
     return buf

@@ -236,7 +236,8 @@ def _prepare(
         rec.error = _message(exc, camera.image_path)
         return rec
     lidar = project_lidar(points, camera, settings.projection)
-    rec.lidar_depth = encode_depth_png16(lidar.to_dense(), sparse=True)  # the one dense LiDAR image
+    with lidar.dense_scratch() as dense:  # the one dense LiDAR image, for its PNG
+        rec.lidar_depth = encode_depth_png16(dense, sparse=True)
     if settings.embed_images:
         rec.image = bytes(data)
     return PendingImage(record=rec, image=image, lidar=lidar, camera=camera)

@@ -547,3 +547,38 @@ def test_lidar_depth_image_is_the_dense_form_of_lidar_depth_sparse() -> None:
         back = SparseDepth.from_dense(dense)
         np.testing.assert_array_equal(back.lin, sparse.lin)
         np.testing.assert_array_equal(back.depth, sparse.depth)
+
+
+def test_dense_scratch_equals_to_dense_and_leaves_the_buffer_clean() -> None:
+    rng = np.random.default_rng(15)
+    H, W = 23, 31
+    images = [np.where(rng.random((H, W)) < 0.2, rng.uniform(1, 50, (H, W)), 0).astype(np.float32) for _ in range(3)]
+    for dense in images:
+        sparse = SparseDepth.from_dense(dense)
+        with sparse.dense_scratch() as view:
+            np.testing.assert_array_equal(view, dense)
+            assert view.shape == (H, W) and view.dtype == np.float32
+            with sparse.dense_scratch() as nested:  # nested on one thread: a fresh image, same values
+                assert nested is not view and not np.shares_memory(nested, view)
+                np.testing.assert_array_equal(nested, dense)
+        assert not view.any()  # zeroed again on exit (the next image starts clean)
+    with pytest.raises(RuntimeError), SparseDepth.from_dense(images[0]).dense_scratch() as view:
+        raise RuntimeError("consumer failed")
+    assert not view.any()
+    # threads get their own buffers
+    results: dict[int, bool] = {}
+
+    def work(t: int) -> None:
+        ok = True
+        for k in range(50):
+            dense = images[(t + k) % 3]
+            with SparseDepth.from_dense(dense).dense_scratch() as view:
+                ok &= bool(np.array_equal(view, dense))
+        results[t] = ok
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert results == {0: True, 1: True, 2: True, 3: True}

@@ -166,22 +166,23 @@ def test_pending_image_carries_the_sparse_lidar_and_the_dense_image_is_made_once
     np.testing.assert_array_equal(pend.lidar.lin, expected.lin)
     np.testing.assert_array_equal(pend.lidar.depth, expected.depth)
 
-    calls = {"to_dense": 0, "params": 0}
-    to_dense, params = SparseDepth.to_dense, ProjectionConfig.params
+    calls = {"to_dense": 0, "dense_scratch": 0, "params": 0}
+    to_dense, dense_scratch, params = SparseDepth.to_dense, SparseDepth.dense_scratch, ProjectionConfig.params
 
-    def counting_to_dense(self):
-        calls["to_dense"] += 1
-        return to_dense(self)
+    def counting(name, fn):
+        def wrapper(self):
+            calls[name] += 1
+            return fn(self)
 
-    def counting_params(self):
-        calls["params"] += 1
-        return params(self)
+        return wrapper
 
-    monkeypatch.setattr(SparseDepth, "to_dense", counting_to_dense)
-    monkeypatch.setattr(ProjectionConfig, "params", counting_params)
+    monkeypatch.setattr(SparseDepth, "to_dense", counting("to_dense", to_dense))
+    monkeypatch.setattr(SparseDepth, "dense_scratch", counting("dense_scratch", dense_scratch))
+    monkeypatch.setattr(ProjectionConfig, "params", counting("params", params))
     rows = list(iter_scene_rows(adapter, scene, model, Config()))
     assert all(r.error is None for r in rows)
-    assert calls["to_dense"] == len(rows)  # once per image: the lidar_depth PNG; alignment and metrics never
+    # once per image, for the lidar_depth PNG (in a reused buffer); alignment and metrics never
+    assert calls["dense_scratch"] == len(rows) and calls["to_dense"] == 0
     assert calls["params"] == 1  # projection parameters resolved once per scene
 
 
@@ -195,6 +196,7 @@ def test_label_image_needs_no_dense_lidar(world, monkeypatch):
         raise AssertionError("alignment and metrics must not make the dense LiDAR image")
 
     monkeypatch.setattr(SparseDepth, "to_dense", no_dense)
+    monkeypatch.setattr(SparseDepth, "dense_scratch", no_dense)
     rec = label_image(pend, out, SceneSettings.from_config(Config()))
     assert rec.depth is not None and rec.metrics.lidar_points == len(pend.lidar) > 0
 
