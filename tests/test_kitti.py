@@ -278,7 +278,7 @@ def test_registry_lists_kitti_with_description_and_needs() -> None:
 def test_unknown_option_is_refused_listing_the_known_ones(gen) -> None:
     assert not has_option("kitti", "sweeps") and has_option(KittiAdapter, "stride")
     with pytest.raises(
-        DatasetError, match=r"kitti has no option 'sweeps'; known options: stride \(int >= 1, default 5\)"
+        DatasetError, match=r"kitti has no option 'sweeps'; known options: stride \(int >= 1 or none, default None\)"
     ):
         open_adapter("kitti", gen.root, options={"sweeps": 2})
 
@@ -308,7 +308,12 @@ def test_options_convert_cli_strings_and_report_effective_values(gen) -> None:
     opts = make_options("kitti", {"stride": "2", "cameras": "IMAGE_03, image_02", "convention": "PyKitti"})
     assert opts == KittiAdapter.Options(stride=2, cameras=("image_03", "image_02"), convention="pykitti")
     adapter = open_adapter("kitti", gen.root, options={"stride": "2"})
-    assert adapter.effective_options() == {"stride": 2, "cameras": ["image_02", "image_03"], "convention": "devkit"}
+    assert adapter.effective_options() == {
+        "stride": 2,
+        "cameras": ["image_02", "image_03"],
+        "convention": "devkit",
+        "rate_hz": 2.0,
+    }
     json.dumps(adapter.effective_options())
 
 

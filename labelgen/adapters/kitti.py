@@ -15,9 +15,11 @@ What it produces:
   never by list position: some real drives lack Velodyne files (e.g. drive 0009, 177-180) and a
   positional pairing would silently misalign everything after the gap. A frame number missing
   from any stream (no data file, or an empty ``timestamps.txt`` line for a camera) is skipped.
-  2 Hz = file numbers ``n`` with ``n % stride == 0`` (``stride=5`` at 10 Hz); a grid frame that is
-  missing is skipped, not replaced by a neighbour, so the grid stays aligned in time.
-  ``Frame.index = n // stride``; ``Frame.meta["frame_number"] = n``.
+  Subsampling: by default by time, ``rate_hz`` (2.0) on the first camera's timestamps of the paired
+  frames (:mod:`labelgen.adapters.sampling`: every 5th frame at 10 Hz; a missing frame shifts the
+  selection to the next one), ``Frame.index`` = 0, 1, 2, ...; with the legacy ``stride`` option,
+  file numbers ``n`` with ``n % stride == 0`` (a missing grid frame is skipped, not replaced) and
+  ``Frame.index = n // stride``. ``Frame.meta["frame_number"] = n``.
 * Ego frame = the OXTS IMU frame. ``T_world_ego`` (of the frame and of its cameras: KITTI is
   synchronised at the trigger, so there is one pose per frame number) = pykitti's ``T_w_imu``: Mercator with earth
   radius 6378137 m and scale ``cos(lat0)``, translation relative to the origin packet, rotation
@@ -41,13 +43,21 @@ What it produces:
 * Timestamps: ``timestamps.txt`` lines ``YYYY-MM-DD HH:MM:SS.fffffffff`` (ns, no time zone;
   read as UTC) -> integer µs (truncated). ``Frame.timestamp_us`` = the first camera's.
 
-Options (:class:`KittiAdapter.Options`): ``stride``, ``cameras``, ``convention``. Data identity:
+Options (:class:`KittiAdapter.Options`): ``stride``, ``cameras``, ``convention``, ``rate_hz``
+(``stride`` and ``rate_hz`` exclude each other). Data identity:
 the content of each date's three calibration files, of every drive's ``timestamps*.txt`` and OXTS
 text files, and the names and sizes of the drives' image and Velodyne files.
 
-Calibration rotations are given with 7 digits and are orthonormal only to ~1e-7; they are
-projected onto the nearest rotation (SVD) so that rigid inverses downstream are exact; this moves
-pixels by < 1e-4 px.
+Calibration rotations are given with 7 digits and are orthonormal only to ~1e-7 (largest
+``max |R^T R - I|`` on the real 2011_09_26 calibration: 9.97e-08); they are projected onto the
+nearest rotation (SVD) so that rigid inverses downstream are exact, which moves pixels by
+< 1e-4 px -- but only within :data:`labelgen.adapters.validate.ROTATION_TOL` (1e-3): a matrix
+further from a rotation (e.g. scaled), a reflection or a non-finite value is invalid. Invalid
+calibration values are per-camera errors (``Camera.error``, naming the file and key): ``P_rect_0X``
+affects camera X; ``R_rect_00``, ``calib_velo_to_cam.txt`` and ``calib_imu_to_velo.txt`` every
+camera (the latter also the LiDAR: ``Frame.error``). A non-finite OXTS packet is its frame's error
+(identity placeholder pose). Missing files or keys still fail the scene. A 0-byte Velodyne file
+is an error naming it; non-finite points are dropped.
 """
 
 from __future__ import annotations
@@ -55,13 +65,16 @@ from __future__ import annotations
 import calendar
 import re
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
 from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register
+from labelgen.adapters import validate as check
+from labelgen.adapters.sampling import rate_option, select_by_rate, stride_option
+from labelgen.adapters.validate import GeometryError
 from labelgen.geometry import inv_T, make_T, transform_points
 from labelgen.types import Camera, Frame, Scene
 
@@ -115,13 +128,11 @@ def read_calib_file(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
-def _nearest_rotation(R: np.ndarray) -> np.ndarray:
-    """Nearest orthonormal matrix (polar decomposition); KITTI's 7-digit rotations are off by ~1e-7."""
-    U, _, Vt = np.linalg.svd(R)
-    Q = U @ Vt
-    if np.linalg.det(Q) < 0:  # a reflection would mean a corrupt file, not rounding
-        raise ValueError("matrix is not close to a rotation")
-    return Q
+def _rotation(R: np.ndarray, path: Path, key: str) -> np.ndarray:
+    """The nearest rotation (SVD) of a stored 3x3 rotation: KITTI's 7-digit rotations are off by
+    ~1e-7; one further from a rotation than :data:`labelgen.adapters.validate.ROTATION_TOL` (or a
+    reflection, or a non-finite one) is a :class:`GeometryError` naming the file and key."""
+    return check.rotation(R, str(path), f"{key!r}", project=True)
 
 
 def _get(calib: dict[str, np.ndarray], key: str, size: int, path: Path) -> np.ndarray:
@@ -136,10 +147,15 @@ def _get(calib: dict[str, np.ndarray], key: str, size: int, path: Path) -> np.nd
 def _rigid(calib: dict[str, np.ndarray], path: Path) -> np.ndarray:
     R = _get(calib, "R", 9, path).reshape(3, 3)
     T = _get(calib, "T", 3, path)
+    return make_T(_rotation(R, path, "R"), check.translation(T, str(path), "'T'"))
+
+
+def _geometry(fallback: np.ndarray, fn: Callable[..., np.ndarray], *args: Any) -> tuple[np.ndarray, str | None]:
+    """``(fn(*args), None)``, or ``(fallback, message)`` when ``fn`` raises a :class:`GeometryError`."""
     try:
-        return make_T(_nearest_rotation(R), T)
-    except ValueError as e:
-        raise DatasetError(f"{path}: 'R' is not a rotation matrix ({e})") from e
+        return fn(*args), None
+    except GeometryError as exc:
+        return fallback, str(exc)
 
 
 @dataclass(frozen=True)
@@ -148,7 +164,8 @@ class KittiCalibration:
 
     ``K[cam]`` (3x3), ``size[cam]`` = (width, height) from ``S_rect``, ``T_cam_velo[cam]`` (4x4,
     camera ``cam`` in the chosen convention), ``T_velo_imu`` (4x4); ``P_rect[cam]`` kept for
-    reference.
+    reference. ``errors[cam]``: why camera ``cam``'s calibration is invalid (its geometry here is
+    then an identity placeholder); ``velo_imu_error``: why ``T_velo_imu`` is (then the identity).
     """
 
     K: dict[str, np.ndarray]
@@ -156,6 +173,8 @@ class KittiCalibration:
     size: dict[str, tuple[int, int] | None]
     T_cam_velo: dict[str, np.ndarray]
     T_velo_imu: np.ndarray
+    errors: dict[str, str] = field(default_factory=dict)
+    velo_imu_error: str | None = None
 
     def T_cam_imu(self, cam: str) -> np.ndarray:
         return self.T_cam_velo[cam] @ self.T_velo_imu
@@ -168,38 +187,70 @@ def load_calibration(
 
     ``cameras`` are stream names (``image_02``...); ``convention`` is ``"devkit"`` (camera = the
     pinhole camera of the full ``P_rect``, see the module docstring) or ``"pykitti"``.
+
+    A missing file or key raises :class:`DatasetError`. Invalid values (a rotation further from
+    orthonormal than :data:`labelgen.adapters.validate.ROTATION_TOL`, a non-finite number, a
+    ``P_rect`` that is not ``K [I | t]`` with positive focal lengths) do not raise: they go into
+    ``errors`` for the cameras they affect (``R``/``T`` of ``calib_velo_to_cam.txt`` and
+    ``R_rect_00``: every camera; ``P_rect_0X``: camera X; ``calib_imu_to_velo.txt``: every camera
+    and ``velo_imu_error``), each naming the file and key.
     """
     if convention not in ("devkit", "pykitti"):
         raise ValueError(f"convention must be 'devkit' or 'pykitti', got {convention!r}")
     date_dir = Path(date_dir)
     cam_path, velo_path, imu_path = (date_dir / f for f in _CALIB_FILES)
     c2c = read_calib_file(cam_path)
-    T_cam0unrect_velo = _rigid(read_calib_file(velo_path), velo_path)
-    T_velo_imu = _rigid(read_calib_file(imu_path), imu_path)
-    try:
-        R_rect = make_T(_nearest_rotation(_get(c2c, "R_rect_00", 9, cam_path).reshape(3, 3)), np.zeros(3))
-    except ValueError as e:
-        raise DatasetError(f"{cam_path}: 'R_rect_00' is not a rotation matrix ({e})") from e
+    velo, imu = read_calib_file(velo_path), read_calib_file(imu_path)
+    for calib, path in ((velo, velo_path), (imu, imu_path)):  # structure first: a missing key fails the scene
+        _get(calib, "R", 9, path), _get(calib, "T", 3, path)
+    R_rect_raw = _get(c2c, "R_rect_00", 9, cam_path).reshape(3, 3)
+    T_cam0unrect_velo, velo_error = _geometry(np.eye(4), _rigid, velo, velo_path)
+    T_velo_imu, velo_imu_error = _geometry(np.eye(4), _rigid, imu, imu_path)
+    R, rect_error = _geometry(np.eye(3), _rotation, R_rect_raw, cam_path, "R_rect_00")
+    R_rect = make_T(R, np.zeros(3))
+    shared_error = velo_imu_error or velo_error or rect_error
     T_rect0_velo = R_rect @ T_cam0unrect_velo
-    K, P_rect, size, T_cam_velo = {}, {}, {}, {}
+    K, P_rect, size, T_cam_velo, errors = {}, {}, {}, {}, {}
     for cam in cameras:
         num = cam[-2:]
         P = _get(c2c, f"P_rect_{num}", 12, cam_path).reshape(3, 4)
-        if P[0, 0] <= 0 or P[1, 1] <= 0 or P[2, 2] != 1.0 or P[2, 0] != 0 or P[2, 1] != 0 or P[1, 0] != 0:
-            raise DatasetError(f"{cam_path}: P_rect_{num} is not a rectified projection [K | p] with K[2] = (0, 0, 1)")
-        Kc = P[:, :3].copy()
+        Kc, error = _geometry(np.eye(3), _rectified_K, P, cam_path, num)
+        error = shared_error or error
         T_X = np.eye(4)
-        if convention == "devkit":
-            # P = K [I | t]  =>  t = K^-1 p4: the full optical-centre offset of camera X from rect cam 0.
-            T_X[:3, 3] = np.linalg.solve(Kc, P[:, 3])
+        if error is None:
+            if convention == "devkit":
+                # P = K [I | t]  =>  t = K^-1 p4: the full optical-centre offset of camera X from rect cam 0.
+                T_X[:3, 3] = np.linalg.solve(Kc, P[:, 3])
+            else:
+                T_X[0, 3] = P[0, 3] / P[0, 0]  # pykitti: x baseline only
+            T_cam_velo[cam] = T_X @ T_rect0_velo
         else:
-            T_X[0, 3] = P[0, 3] / P[0, 0]  # pykitti: x baseline only
+            errors[cam] = error
+            T_cam_velo[cam] = np.eye(4)
         K[cam] = Kc
         P_rect[cam] = P
         s = c2c.get(f"S_rect_{num}")
         size[cam] = (int(round(s[0])), int(round(s[1]))) if s is not None and s.size == 2 else None
-        T_cam_velo[cam] = T_X @ T_rect0_velo
-    return KittiCalibration(K=K, P_rect=P_rect, size=size, T_cam_velo=T_cam_velo, T_velo_imu=T_velo_imu)
+    return KittiCalibration(
+        K=K,
+        P_rect=P_rect,
+        size=size,
+        T_cam_velo=T_cam_velo,
+        T_velo_imu=T_velo_imu,
+        errors=errors,
+        velo_imu_error=velo_imu_error,
+    )
+
+
+def _rectified_K(P: np.ndarray, path: Path, num: str) -> np.ndarray:
+    """``K = P[:, :3]`` of a rectified projection ``P_rect = K [I | t]`` (validated: finite, positive
+    focal lengths, ``K[1, 0] = 0``, last row ``(0, 0, 1)``)."""
+    if not np.all(np.isfinite(P)):
+        raise GeometryError(f"{path}: 'P_rect_{num}' is not finite: {P.ravel().tolist()}")
+    K = check.intrinsics(P[:, :3], str(path), f"'P_rect_{num}' intrinsics")
+    if K[1, 0] != 0:
+        raise GeometryError(f"{path}: 'P_rect_{num}' is not a rectified projection [K | p] (K[1, 0] = {K[1, 0]:g})")
+    return K.copy()
 
 
 def parse_timestamp_ns(line: str) -> int | None:
@@ -290,12 +341,14 @@ def load_velodyne(path: str | Path) -> np.ndarray:
         raw = path.read_bytes()
     except FileNotFoundError as e:
         raise DatasetError(f"{path}: Velodyne file missing; re-extract the drive's sync zip") from e
+    if not raw:
+        raise DatasetError(f"{path}: Velodyne file is empty (0 bytes); re-extract the drive's sync zip")
     if len(raw) % 16:
         raise DatasetError(
             f"{path}: size {len(raw)} bytes is not a multiple of 16 (N x 4 float32); the file is truncated or "
             "not a KITTI Velodyne scan; re-download the drive"
         )
-    return np.frombuffer(raw, dtype="<f4").reshape(-1, 4)[:, :3].astype(np.float64)
+    return check.finite_points(np.frombuffer(raw, dtype="<f4").reshape(-1, 4)[:, :3].astype(np.float64))
 
 
 def _png_size(path: Path) -> tuple[int, int]:
@@ -367,19 +420,21 @@ class KittiAdapter(Adapter):
 
     @dataclass(frozen=True)
     class Options:
-        stride: int = option(5, "keep file numbers n with n % stride == 0 (5 = 10 Hz -> 2 Hz; 1 = every frame)", min=1)
+        stride: int | None = stride_option("file numbers n with n % stride == 0; 5 = 10 Hz -> 2 Hz, 1 = every frame")
         cameras: tuple[str, ...] = option(
             DEFAULT_CAMERAS, "camera streams to use, in this order (missing ones are skipped)", choices=CAMERA_STREAMS
         )
         convention: Literal["devkit", "pykitti"] = option(
             "devkit", "camera model: devkit = the exact P_rect camera, pykitti = x baseline only"
         )
+        rate_hz: float = rate_option("on the ~10 Hz synced frames 2.0 keeps every 5th")
 
     def __init__(
         self, root: str | Path, version: str | None = None, split: str | None = None, options: Options | None = None
     ) -> None:
         super().__init__(root, version, split, options)
-        self.stride: int = self.options.stride
+        self.stride: int | None = self.options.stride
+        self.rate_hz: float = self.options.rate_hz
         self.cameras: tuple[str, ...] = self.options.cameras
         self.convention: str = self.options.convention
         self._calib: dict[str, KittiCalibration] = {}
@@ -427,8 +482,15 @@ class KittiAdapter(Adapter):
                     else:
                         digest.add_listing(path)
 
-    def _selected(self, drive: _Drive) -> list[int]:
-        return [n for n in drive.numbers if n % self.stride == 0]
+    def _selected(self, drive: _Drive) -> list[tuple[int, int]]:
+        """``(frame index, file number)`` of the kept frames: by ``rate_hz`` on the first camera's
+        timestamps (index = 0, 1, 2, ...), or with ``stride`` numbers ``n % stride == 0`` (index
+        ``n // stride``, as before)."""
+        if self.stride is not None:
+            return [(n // self.stride, n) for n in drive.numbers if n % self.stride == 0]
+        ts = drive.cam_ts[drive.cameras[0]]
+        kept = select_by_rate([ts[n] for n in drive.numbers], self.rate_hz)
+        return [(i, drive.numbers[k]) for i, k in enumerate(kept)]
 
     def scenes(self) -> list[Scene]:
         drives = self._drive_dirs()
@@ -447,10 +509,10 @@ class KittiAdapter(Adapter):
             try:
                 drive = self._drive(d)
                 n = len(self._selected(drive))
-                num_frames, num_images = n, n * len(drive.cameras)
+                num_frames, num_images, skipped = n, n * len(drive.cameras), len(drive.numbers) - n
             except DatasetError:
-                num_frames = num_images = None  # frames() raises the error for this drive
-            out.append(Scene(d.name, self.name, self.split or "all", num_frames, num_images))
+                num_frames = num_images = skipped = None  # frames() raises the error for this drive
+            out.append(Scene(d.name, self.name, self.split or "all", num_frames, num_images, skipped))
         return out
 
     def calibration(self, date: str) -> KittiCalibration:
@@ -473,20 +535,27 @@ class KittiAdapter(Adapter):
         calib = self.calibration(drive.date)
         oxts_files = drive.files[_OXTS_STREAM]
         # Mercator scale and origin from the drive's first OXTS file, not the first selected frame.
-        origin = _read_oxts(oxts_files[min(oxts_files)])
-        numbers = self._selected(drive)
-        if not numbers:
+        origin_path = oxts_files[min(oxts_files)]
+        origin = _read_oxts(origin_path)
+        selected = self._selected(drive)
+        if not selected:
             return
+        numbers = [n for _, n in selected]
         packets = np.stack([_read_oxts(oxts_files[n]) for n in numbers])
         poses = oxts_poses(packets, origin)
         T_imu_velo = inv_T(calib.T_velo_imu)
         sizes = {}
         for c in drive.cameras:
             sizes[c] = calib.size[c] or _png_size(drive.files[c][numbers[0]])
-        for n, T_w_imu in zip(numbers, poses, strict=True):
+        for (index, n), T_w_imu in zip(selected, poses, strict=True):
+            # A non-finite OXTS packet (or origin packet) is this frame's error, with an identity pose.
+            where = f"{oxts_files[n]} (Mercator origin {origin_path.name})"
+            T_w_imu, pose_error = _geometry(np.eye(4), check.rigid, T_w_imu, where, "OXTS pose")
+            frame_error = pose_error or calib.velo_imu_error
             cameras = []
             for c in drive.cameras:
                 img = drive.files[c][n]
+                error = calib.errors.get(c) or pose_error
                 cameras.append(
                     Camera(
                         name=c,
@@ -500,16 +569,18 @@ class KittiAdapter(Adapter):
                         read_bytes=_reader(img),
                         distortion=None,
                         meta={"frame_number": n},
+                        error=None if error is None else f"{error} (camera {c}, frame {n})",
                     )
                 )
             yield Frame(
                 scene=scene_id,
-                index=n // self.stride,
+                index=index,
                 timestamp_us=cameras[0].timestamp_us,
                 cameras=cameras,
                 load_points=self._points_loader(drive.files[_LIDAR_STREAM][n], T_w_imu @ T_imu_velo),
                 T_world_ego=T_w_imu.copy(),
                 meta={"frame_number": n, "date": drive.date},
+                error=frame_error,
             )
 
     @staticmethod
