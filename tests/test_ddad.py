@@ -261,7 +261,7 @@ def test_point_cloud_npz_plain_structured_and_reordered_columns(tmp_path: Path) 
         load_point_cloud_npz(tmp_path / "junk.npz")
 
 
-def test_datum_path_escaping_the_root_is_refused(tmp_path: Path) -> None:
+def test_datum_path_escaping_the_root_is_refused_as_that_cameras_error(tmp_path: Path) -> None:
     fx = write_ddad_fixture(tmp_path / "ddad", samples=1)
     path = fx.root / fx.scene_json["000000"]
     scene = json.loads(path.read_text())
@@ -269,8 +269,11 @@ def test_datum_path_escaping_the_root_is_refused(tmp_path: Path) -> None:
         if "image" in d["datum"]:
             d["datum"]["image"]["filename"] = "../../../../etc/passwd"
     path.write_text(json.dumps(scene))
-    with pytest.raises(DatasetError, match="escapes the dataset root"):
-        list(open_adapter("ddad", fx.root).frames("000000"))
+    (frame,) = open_adapter("ddad", fx.root).frames("000000")  # a per-camera error, not a failed scene
+    assert frame.cameras and all("escapes the dataset root" in c.error for c in frame.cameras)
+    assert frame.error is None and len(frame.load_points()) > 0
+    with pytest.raises(DatasetError):
+        frame.cameras[0].read_bytes()  # never read
 
 
 # ---------------------------------------------------------------------------------------------

@@ -14,8 +14,12 @@ What it produces:
 * One :class:`~labelgen.types.Scene` per scene JSON: ``id`` = its folder (``000150``); listing
   reads only the dataset JSON, so ``num_frames``/``num_images`` are ``None`` (counting would mean
   parsing every multi-MB scene JSON). A missing scene JSON raises from :meth:`frames`.
-* Frames: ``scene.samples`` in list order (time order); 2 Hz = every ``stride``-th sample
-  (``stride=5`` at 10 Hz), ``Frame.index`` = sample position // stride.
+* Frames: ``scene.samples`` in list order (time order), subsampled by time with ``rate_hz``
+  (default 2.0: every 5th sample at 10 Hz, every sample of a 1 Hz scene; see
+  :mod:`labelgen.adapters.sampling`), ``Frame.index`` = 0, 1, 2, ...; with the legacy ``stride``
+  option every ``stride``-th sample, ``Frame.index`` = sample position // stride.
+  ``Scene.skipped_frames`` is ``None`` (the scene JSON is not parsed to list scenes);
+  :meth:`DdadAdapter.skipped_frames` counts them from the scene JSON.
 * Names are matched case-insensitively (datum ``LIDAR`` vs calibration ``lidar``), as dgp does.
   Cameras: the sample's image datums among ``cameras`` (default ``camera_01, camera_05 ...
   camera_09``; whichever are present), in that order; ``Camera.name`` keeps the datum's spelling.
@@ -26,7 +30,15 @@ What it produces:
   ``Frame.T_world_ego`` = the vehicle pose at the LiDAR time, ``pose_WS · inv(T_vehicle_lidar)``
   (DDAD's LiDAR extrinsic is the identity, so this is the LiDAR datum pose); a sample without
   LiDAR (test split) uses its first camera's vehicle pose and says so in ``Frame.warnings``.
-  As in dgp, a missing or all-zero quaternion is the identity.
+  Protobuf JSON omits defaults: a missing ``pose`` or ``rotation`` is the identity. A given
+  quaternion must be a unit quaternion and every number finite (:func:`dgp_pose`,
+  :mod:`labelgen.adapters.validate`).
+* Invalid geometry is an error where it belongs: a camera whose calibration entry (intrinsics
+  with fx, fy > 0, unit-quaternion extrinsic), datum pose or image path is missing or invalid gets
+  ``Camera.error`` naming the scene/calibration JSON and record (its row is an error row, the other
+  cameras are labelled); an invalid LiDAR extrinsic or datum pose gives ``Frame.error`` (identity
+  placeholder pose, every row of the frame carries it). LiDAR entries' all-zero intrinsics are
+  never validated. A 0-byte ``.npz`` is an error naming it; non-finite points are dropped.
 * Intrinsics ``fx, fy, cx, cy`` (``skew`` ignored, as dgp); distortion (OpenCV k1, k2, p1, p2, k3)
   only when the calibration carries non-zero fields (DDAD's images are undistorted: ``None``).
   Models labelgen cannot project (``fisheye``, ``k4..k6``) are an error, not silently dropped.
@@ -34,7 +46,8 @@ What it produces:
   if the 17-digit file stem were µs; the stem actually counts units of 1e-7 s (10 Hz spacing,
   year 2019), so ``timestamp_us = value // 10`` (sub-µs truncated). If a datum has no timestamp
   the file stem is used.
-* Options (:class:`DdadAdapter.Options`): ``stride``, ``cameras``, ``lidar``. Data identity: the
+* Options (:class:`DdadAdapter.Options`): ``stride``, ``cameras``, ``lidar``, ``rate_hz`` (``stride`` and
+  ``rate_hz`` exclude each other). Two scene files giving the same scene id are an error. Data identity: the
   content of the dataset JSON, of the selected scenes' JSON files and of their calibration JSONs.
 * Sensor files are read lazily: a missing ``.npz`` or image raises :class:`DatasetError` naming
   the file from ``Frame.load_points`` / ``Camera.read_bytes``; other frames and scenes go on.
@@ -54,7 +67,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register, resolve_inside
-from labelgen.geometry import inv_T, make_T, quat_to_rot, transform_points
+from labelgen.adapters import validate as check
+from labelgen.adapters.sampling import rate_option, select_by_rate, stride_option
+from labelgen.geometry import inv_T, make_T, transform_points
 from labelgen.types import Camera, Frame, Scene
 
 __all__ = [
@@ -107,7 +122,14 @@ def parse_dgp_timestamp(value: Any) -> int:
 
 
 def dgp_pose(pose: dict | None, where: str) -> np.ndarray:
-    """4x4 ``T_ref_this`` of a DGP ``Pose`` (``x_ref = R(q) x + t``); zero/missing quaternion = identity."""
+    """4x4 ``T_ref_this`` of a DGP ``Pose`` (``x_ref = R(q) x + t``), validated.
+
+    Protobuf JSON omits default values, so a missing ``pose``, a missing/empty ``rotation`` or
+    ``translation`` and a missing component (``qx``...) are the protobuf defaults: identity pose,
+    identity rotation, zero translation, 0. A ``rotation`` that is given must be a unit quaternion
+    (within :data:`labelgen.adapters.validate.QUATERNION_NORM_TOL`; an explicit all-zero or NaN one
+    is an error) and every number finite: else a :class:`~labelgen.adapters.validate.GeometryError`
+    naming ``where``."""
     if not pose:
         return np.eye(4)
     try:
@@ -117,8 +139,8 @@ def dgp_pose(pose: dict | None, where: str) -> np.ndarray:
         t = np.array([float(tr.get(k, 0.0)) for k in ("x", "y", "z")])
     except (TypeError, ValueError, AttributeError) as e:
         raise DatasetError(f"{where}: pose must be {{rotation: {{qw,qx,qy,qz}}, translation: {{x,y,z}}}} ({e})") from e
-    R = np.eye(3) if not np.any(q) else quat_to_rot(q)
-    return make_T(R, t)
+    R = np.eye(3) if not r else check.quat_rotation(q, where, "pose rotation (qw, qx, qy, qz)")
+    return make_T(R, check.translation(t, where, "pose translation"))
 
 
 def load_point_cloud_npz(path: str | Path, point_format: list[str] | None = None) -> np.ndarray:
@@ -128,6 +150,7 @@ def load_point_cloud_npz(path: str | Path, point_format: list[str] | None = None
     name, else the first three) or a structured array with fields X, Y, Z (any case).
     """
     path = Path(path)
+    check.require_nonempty(path, "point cloud file", "re-extract the scene")
     try:
         with np.load(path, allow_pickle=False) as z:
             if "data" not in z.files:
@@ -143,7 +166,9 @@ def load_point_cloud_npz(path: str | Path, point_format: list[str] | None = None
         fields = {n.lower(): n for n in data.dtype.names}
         if not all(k in fields for k in ("x", "y", "z")):
             raise DatasetError(f"{path}: structured point cloud has fields {data.dtype.names}, needs X, Y, Z")
-        return np.stack([data[fields[k]].astype(np.float64).ravel() for k in ("x", "y", "z")], axis=-1)
+        return check.finite_points(
+            np.stack([data[fields[k]].astype(np.float64).ravel() for k in ("x", "y", "z")], axis=-1)
+        )
     if data.ndim != 2 or data.shape[1] < 3:
         raise DatasetError(f"{path}: point cloud 'data' has shape {data.shape}, expected (N, >=3) X, Y, Z, ...")
     cols = [0, 1, 2]
@@ -151,7 +176,7 @@ def load_point_cloud_npz(path: str | Path, point_format: list[str] | None = None
         upper = [str(f).upper() for f in point_format]
         if all(k in upper for k in ("X", "Y", "Z")) and len(upper) == data.shape[1]:
             cols = [upper.index(k) for k in ("X", "Y", "Z")]
-    return data[:, cols].astype(np.float64)
+    return check.finite_points(data[:, cols].astype(np.float64))
 
 
 def _read_json(path: Path, what: str) -> Any:
@@ -162,6 +187,14 @@ def _read_json(path: Path, what: str) -> Any:
         raise DatasetError(f"{path}: {what} missing; re-extract the dataset or fix the path in the dataset JSON") from e
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path}: {what} is not valid JSON ({e})") from e
+
+
+def _no_bytes() -> bytes:
+    raise DatasetError("camera has an error: its image is not read")
+
+
+def _no_points() -> np.ndarray:
+    raise DatasetError("frame has an error: its LiDAR is not read")
 
 
 def _file_reader(path: Path, what: str) -> Callable[[], bytes]:
@@ -194,17 +227,19 @@ class DdadAdapter(Adapter):
 
     @dataclass(frozen=True)
     class Options:
-        stride: int = option(5, "keep every stride-th sample (5 = 10 Hz -> 2 Hz)", min=1)
+        stride: int | None = stride_option("every stride-th sample; 5 = 10 Hz -> 2 Hz")
         cameras: tuple[str, ...] = option(
             DEFAULT_CAMERAS, "camera datum names to use, in this order (case-insensitive; missing ones are skipped)"
         )
         lidar: str = option("lidar", "LiDAR datum name (case-insensitive); else the sample's first point cloud")
+        rate_hz: float = rate_option("on 10 Hz samples 2.0 keeps every 5th")
 
     def __init__(
         self, root: str | Path, version: str | None = None, split: str | None = None, options: Options | None = None
     ) -> None:
         super().__init__(root, version, split, options)
-        self.stride: int = self.options.stride
+        self.stride: int | None = self.options.stride
+        self.rate_hz: float = self.options.rate_hz
         self.cameras: tuple[str, ...] = tuple(c.lower() for c in self.options.cameras)
         self.lidar: str = self.options.lidar.lower()
         self.dataset_json = self._find_dataset_json()
@@ -258,6 +293,11 @@ class DdadAdapter(Adapter):
                     sid_name = p.parent.as_posix() if p.parent.as_posix() not in ("", ".") else p.stem
                     if sid_name in out:
                         sid_name = f"{sid_name}_{p.stem}"
+                    if sid_name in out:
+                        raise DatasetError(
+                            f"{self.dataset_json}: scene_splits list {out[sid_name][0]!r} and {rel!r}, which both "
+                            f"give the scene id {sid_name!r}; scene ids must be unique: fix the dataset JSON"
+                        )
                     out[sid_name] = (rel, _SPLIT_NAMES.get(sid, sid))
             self._scene_files = out
         return self._scene_files
@@ -281,8 +321,9 @@ class DdadAdapter(Adapter):
 
     # -- calibration -------------------------------------------------------------------------
 
-    def _calibration(self, scene_dir: Path, key: str) -> dict[str, tuple[dict, np.ndarray]]:
-        """lower(name) -> (intrinsics dict, T_vehicle_sensor) of one calibration file (cached)."""
+    def _calibration(self, scene_dir: Path, key: str) -> dict[str, tuple[dict, np.ndarray | str]]:
+        """lower(name) -> (intrinsics dict, T_vehicle_sensor) of one calibration file (cached);
+        an invalid extrinsic is kept as its error message (the sensor's rows carry it)."""
         path = resolve_inside(self.root, self._rel(scene_dir, f"calibration/{key}.json"), "calibration JSON")
         if path not in self._calib_cache:
             cal = _read_json(path, "calibration JSON")
@@ -295,25 +336,34 @@ class DdadAdapter(Adapter):
                     "must have the same length"
                 )
             self._calib_cache[path] = {
-                str(n).lower(): (i or {}, dgp_pose(e, f"{path} extrinsics of {n}"))
+                str(n).lower(): (i or {}, self._extrinsic(e, f"{path}: extrinsics of {n}"))
                 for n, i, e in zip(names, intr, extr, strict=True)
             }
         return self._calib_cache[path]
 
     @staticmethod
+    def _extrinsic(pose: dict | None, where: str) -> np.ndarray | str:
+        try:
+            return dgp_pose(pose, where)
+        except DatasetError as exc:
+            return str(exc)
+
+    @staticmethod
     def _intrinsics(intr: dict, where: str) -> tuple[np.ndarray, np.ndarray | None]:
+        """K and distortion of a *camera* calibration entry (validated: finite, positive focal
+        lengths); LiDAR entries carry all-zero intrinsics and are never passed here."""
         try:
             fx, fy, cx, cy = (float(intr.get(k, 0.0)) for k in ("fx", "fy", "cx", "cy"))
+            d = np.array([float(intr.get(k, 0.0) or 0.0) for k in _DISTORTION_OK])
+            bad = any(float(intr.get(k, 0.0) or 0.0) for k in _DISTORTION_BAD)
         except (TypeError, ValueError) as e:
-            raise DatasetError(f"{where}: intrinsics fx, fy, cx, cy must be numbers ({e})") from e
-        if fx <= 0 or fy <= 0:
-            raise DatasetError(f"{where}: camera intrinsics have fx={fx}, fy={fy}; expected positive focal lengths")
-        if intr.get("fisheye") or any(float(intr.get(k, 0.0) or 0.0) for k in _DISTORTION_BAD):
+            raise DatasetError(f"{where}: intrinsics fx, fy, cx, cy (and distortion) must be numbers ({e})") from e
+        K = check.intrinsics([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], where, "camera intrinsics")
+        if intr.get("fisheye") or bad:
             raise DatasetError(
                 f"{where}: fisheye / k4-k6 distortion is not supported (labelgen projects k1,k2,p1,p2,k3)"
             )
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        d = np.array([float(intr.get(k, 0.0) or 0.0) for k in _DISTORTION_OK])
+        d = check.distortion(d, where, what="distortion k1, k2, p1, p2, k3")
         return K, (d if np.any(d) else None)
 
     def _rel(self, scene_dir: Path, filename: str) -> str:
@@ -335,10 +385,46 @@ class DdadAdapter(Adapter):
         if not isinstance(samples, list) or not isinstance(data, list):
             raise DatasetError(f"{scene_path}: scene JSON needs lists 'samples' and 'data'")
         datums = {d.get("key"): d for d in data if isinstance(d, dict)}
-        for pos in range(0, len(samples), self.stride):
-            yield self._frame(scene_id, pos, samples[pos], datums, scene_dir, scene_path)
+        for index, pos in self._selected(samples, datums, scene_path):
+            yield self._frame(scene_id, index, pos, samples[pos], datums, scene_dir, scene_path)
 
-    def _frame(self, scene_id: str, pos: int, sample: dict, datums: dict, scene_dir: Path, scene_path: Path) -> Frame:
+    def _selected(self, samples: list, datums: dict, scene_path: Path) -> list[tuple[int, int]]:
+        """``(frame index, sample position)`` of the kept samples: by ``rate_hz`` on the sample
+        timestamps (index 0, 1, 2, ...), or every ``stride``-th sample (index ``pos // stride``)."""
+        if self.stride is not None:
+            return [(pos // self.stride, pos) for pos in range(0, len(samples), self.stride)]
+        times = [self._sample_time(s, datums, f"{scene_path} sample {pos}") for pos, s in enumerate(samples)]
+        return list(enumerate(select_by_rate(times, self.rate_hz)))
+
+    def skipped_frames(self, scene_id: str) -> int:
+        """Native samples of ``scene_id`` that the subsampling leaves out (parses the scene JSON, which
+        :meth:`scenes` does not, so ``Scene.skipped_frames`` is ``None`` for DDAD)."""
+        index = self._scenes_index()
+        if scene_id not in index:
+            raise DatasetError(f"{self.dataset_json}: no scene {scene_id!r} in the selected split(s)")
+        scene_path = resolve_inside(self.root, index[scene_id][0], "scene JSON")
+        scene = _read_json(scene_path, "scene JSON")
+        samples, data = scene.get("samples"), scene.get("data")
+        if not isinstance(samples, list) or not isinstance(data, list):
+            raise DatasetError(f"{scene_path}: scene JSON needs lists 'samples' and 'data'")
+        datums = {d.get("key"): d for d in data if isinstance(d, dict)}
+        return len(samples) - len(self._selected(samples, datums, scene_path))
+
+    def _sample_time(self, sample: dict, datums: dict, where: str) -> int:
+        """A sample's timestamp: its ``id.timestamp``, else its point cloud's, else its first image's."""
+        ts = (sample.get("id") or {}).get("timestamp")
+        if ts is not None:
+            return self._timestamp(ts, where)
+        found = [datums.get(k) or {} for k in sample.get("datum_keys", [])]
+        for kind in ("point_cloud", "image"):
+            for d in found:
+                if kind in (d.get("datum") or {}):
+                    return self._datum_time(d, kind, where)
+        raise DatasetError(f"{where}: sample has no id.timestamp and no datum to take a time from")
+
+    def _frame(
+        self, scene_id: str, index: int, pos: int, sample: dict, datums: dict, scene_dir: Path, scene_path: Path
+    ) -> Frame:
         where = f"{scene_path} sample {pos}"
         calib = self._calibration(scene_dir, str(sample.get("calibration_key", "")))
         images: dict[str, dict] = {}
@@ -357,18 +443,25 @@ class DdadAdapter(Adapter):
         lidar = clouds.get(self.lidar, next(iter(clouds.values()), None))
         cameras = [self._camera(images[c], calib, scene_dir, where) for c in self.cameras if c in images]
         warnings: list[str] = []
+        error = None
+        T_world_ego: np.ndarray | None = None
+        posed = [c for c in cameras if c.error is None]
         if lidar is not None:
             pc = lidar["datum"]["point_cloud"]
             lidar_name = str((lidar.get("id") or {}).get("name", ""))
-            pose_WS = dgp_pose(pc.get("pose"), f"{where} {lidar_name} pose")
             T_vehicle_lidar = calib.get(lidar_name.lower(), ({}, np.eye(4)))[1]
-            T_world_ego: np.ndarray | None = pose_WS @ inv_T(T_vehicle_lidar)
-        elif cameras:
-            T_world_ego = cameras[0].T_world_ego.copy()
-            warnings.append(f"no point_cloud datum: frame pose taken from camera {cameras[0].name}")
+            try:
+                if isinstance(T_vehicle_lidar, str):
+                    raise DatasetError(T_vehicle_lidar)
+                pose_WS = dgp_pose(pc.get("pose"), f"{where}: {lidar_name} datum pose")
+                T_world_ego = pose_WS @ inv_T(T_vehicle_lidar)
+            except DatasetError as exc:
+                error = str(exc)
+        elif posed:
+            T_world_ego = posed[0].T_world_ego.copy()
+            warnings.append(f"no point_cloud datum: frame pose taken from camera {posed[0].name}")
         else:
-            T_world_ego = None
-            warnings.append("no point_cloud datum and no selected camera: no frame pose")
+            warnings.append("no point_cloud datum and no valid selected camera: no frame pose")
         ts = sample.get("id", {}).get("timestamp")
         if ts is not None:
             t_us = self._timestamp(ts, where)
@@ -378,13 +471,14 @@ class DdadAdapter(Adapter):
             t_us = cameras[0].timestamp_us if cameras else 0
         return Frame(
             scene=scene_id,
-            index=pos // self.stride,
+            index=index,
             timestamp_us=t_us,
             cameras=cameras,
-            load_points=self._points_loader(lidar, scene_dir, where),
+            load_points=self._points_loader(lidar, scene_dir, where) if error is None else _no_points,
             T_world_ego=T_world_ego,
             warnings=warnings,
             meta={"sample_index": pos},
+            error=error,
         )
 
     @staticmethod
@@ -404,31 +498,43 @@ class DdadAdapter(Adapter):
         raise DatasetError(f"{where}: datum {d.get('key')} has no id.timestamp and no numeric file stem")
 
     def _camera(self, d: dict, calib: dict, scene_dir: Path, where: str) -> Camera:
+        """One image datum; a missing/invalid calibration entry, pose or path becomes ``Camera.error``
+        (this camera's row is an error row naming the file and record; the others are labelled)."""
         name = str(d["id"]["name"])
         img = d["datum"]["image"]
-        if name.lower() not in calib:
-            raise DatasetError(f"{where}: camera {name} has no entry in calibration names {sorted(calib)}")
-        intr, T_vehicle_cam = calib[name.lower()]
-        K, dist = self._intrinsics(intr, f"{where} calibration of {name}")
         rel = self._rel(scene_dir, str(img.get("filename", "")))
-        path = resolve_inside(self.root, rel, "image")
-        pose_WC = dgp_pose(img.get("pose"), f"{where} {name} pose")
         try:
             width, height = int(img["width"]), int(img["height"])
         except (KeyError, TypeError, ValueError) as e:
             raise DatasetError(f"{where}: image datum {name} needs integer 'width' and 'height'") from e
+        K, dist, T_ego_cam, T_world_ego = np.eye(3), None, np.eye(4), np.eye(4)
+        read: Callable[[], bytes] = _no_bytes
+        error = None
+        try:
+            if name.lower() not in calib:
+                raise DatasetError(f"{where}: camera {name} has no entry in calibration names {sorted(calib)}")
+            intr, T_vehicle_cam = calib[name.lower()]
+            if isinstance(T_vehicle_cam, str):
+                raise DatasetError(T_vehicle_cam)
+            K, dist = self._intrinsics(intr, f"{where}: calibration of {name}")
+            pose_WC = dgp_pose(img.get("pose"), f"{where}: {name} datum pose")
+            read = _file_reader(resolve_inside(self.root, rel, "image"), "image")
+            T_ego_cam, T_world_ego = T_vehicle_cam.copy(), pose_WC @ inv_T(T_vehicle_cam)
+        except DatasetError as exc:
+            error = f"{exc}; the row's geometry columns are placeholders (identity)"
         return Camera(
             name=name,
             image_path=rel,
             width=width,
             height=height,
             K=K,
-            T_ego_cam=T_vehicle_cam.copy(),
-            T_world_ego=pose_WC @ inv_T(T_vehicle_cam),
+            T_ego_cam=T_ego_cam,
+            T_world_ego=T_world_ego,
             timestamp_us=self._datum_time(d, "image", where),
-            read_bytes=_file_reader(path, "image"),
+            read_bytes=read,
             distortion=dist,
             meta={"datum_key": d.get("key")},
+            error=error,
         )
 
     def _points_loader(self, d: dict | None, scene_dir: Path, where: str) -> Callable[[], np.ndarray]:
