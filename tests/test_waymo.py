@@ -444,11 +444,12 @@ def test_options_accept_cli_strings_and_json_values(fixture64):
     adapter = _adapter(fixture64.root, returns=[2, 1], cameras="FRONT")
     assert adapter.returns == (1, 2)
     assert adapter.effective_options() == {
-        "stride": 5,
+        "stride": None,
         "returns": [2, 1],
         "lasers": None,
         "cameras": ["FRONT"],
         "rolling_shutter": True,
+        "rate_hz": 2.0,
     }
     assert [c.name for c in next(adapter.frames(fixture64.segment)).cameras] == ["FRONT"]
 

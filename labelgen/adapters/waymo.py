@@ -32,11 +32,21 @@ Conventions turned into labelgen's here, so nothing downstream knows it reads Wa
   with the single pose (the sub-pixel-time motion is not modelled on the trainer side).
 * LiDAR: all five range images (returns from the ``returns`` option) become world points; the TOP
   LiDAR's per-pixel poses remove the ego motion during the sweep.
-* 10 Hz -> 2 Hz: every ``stride``-th frame (default 5) of the segment's sorted frame timestamps.
+* 10 Hz -> 2 Hz: ``rate_hz`` (default 2.0, :mod:`labelgen.adapters.sampling`: every 5th frame) on
+  the segment's sorted frame timestamps, or every ``stride``-th frame with the legacy ``stride``
+  option; ``Frame.index`` = 0, 1, 2, ... either way.
+* Scenes = every segment with a file in any component folder: a segment missing a component is
+  listed and fails in :meth:`WaymoAdapter.frames` (``vehicle_pose``, ``camera_image``,
+  ``camera_calibration``) or per frame in ``load_points`` (the LiDAR components), naming the
+  missing file; a 0-byte component file is an error naming it.
+* Geometry is validated (:mod:`labelgen.adapters.validate`): an invalid camera calibration
+  (intrinsics with f_u, f_v > 0, finite distortion, rigid extrinsic) or image pose is that camera's
+  ``Camera.error``; an invalid vehicle pose is the frame's ``Frame.error`` (identity placeholder);
+  an invalid LiDAR calibration fails ``load_points`` naming the file; non-finite points are dropped.
 * ``Frame.T_world_ego`` = the frame's ``vehicle_pose`` (``world_from_vehicle``), also kept as
   ``Frame.meta["T_world_vehicle"]``.
 * Options (:class:`WaymoAdapter.Options`): ``stride``, ``returns``, ``lasers``, ``cameras``,
-  ``rolling_shutter``. Data identity: names and sizes of the component Parquet files (a segment's
+  ``rolling_shutter``, ``rate_hz``. Data identity: names and sizes of the component Parquet files (a segment's
   files are written once; their bytes are never read for it).
 
 Parquet is read by column and with a timestamp filter, so a segment's images are never loaded at
@@ -56,6 +66,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register, resolve_inside
+from labelgen.adapters import validate as check
+from labelgen.adapters.sampling import rate_option, select_by_rate, stride_option
 from labelgen.geometry import distort_normalized, project_points
 from labelgen.types import Camera, Frame, Scene
 
@@ -347,6 +359,7 @@ def _read(path: Path, columns: list[str], timestamp_us: int | None = None) -> pa
     """
     if not path.is_file():
         raise DatasetError(f"{path}: missing Waymo v2 component file; download this component for the segment")
+    check.require_nonempty(path, "Waymo v2 component file", "re-download it")
     try:
         schema = pq.read_schema(path)
         missing = [c for c in columns if c not in schema.names]
@@ -451,7 +464,7 @@ class WaymoAdapter(Adapter):
 
     @dataclass(frozen=True)
     class Options:
-        stride: int = option(5, "keep every stride-th frame of the segment (5 = 10 Hz -> 2 Hz)", min=1)
+        stride: int | None = stride_option("every stride-th frame of the segment; 5 = 10 Hz -> 2 Hz")
         returns: tuple[int, ...] = option((1,), "range-image returns turned into points: [1] or [1, 2]", choices=(1, 2))
         lasers: tuple[str, ...] | None = option(
             None, "lasers to use (default: all)", choices=tuple(LASER_NAMES.values())
@@ -460,13 +473,15 @@ class WaymoAdapter(Adapter):
             None, "cameras to use (default: all)", choices=tuple(CAMERA_NAMES.values())
         )
         rolling_shutter: bool = option(True, "project LiDAR with each pixel's readout time (false: one pose per image)")
+        rate_hz: float = rate_option("on the 10 Hz frames 2.0 keeps every 5th")
 
     def __init__(
         self, root: str | Path, version: str | None = None, split: str | None = None, options: Options | None = None
     ) -> None:
         super().__init__(root, version, split, options)
         self.rolling_shutter: bool = self.options.rolling_shutter
-        self.stride: int = self.options.stride
+        self.stride: int | None = self.options.stride
+        self.rate_hz: float = self.options.rate_hz
         self.returns: tuple[int, ...] = tuple(sorted(set(self.options.returns)))
         self.lasers: frozenset[str] | None = None if self.options.lasers is None else frozenset(self.options.lasers)
         self.cameras: frozenset[str] | None = None if self.options.cameras is None else frozenset(self.options.cameras)
@@ -500,19 +515,32 @@ class WaymoAdapter(Adapter):
     # ---- scenes ------------------------------------------------------------------------------
 
     def scenes(self) -> list[Scene]:
-        """Segments with a ``vehicle_pose`` file; reads only key columns (no sensor data)."""
+        """Every segment that has a file in any component folder (so a segment missing a component,
+        e.g. its ``vehicle_pose``, is listed and fails in :meth:`frames` naming the missing file);
+        reads only key columns (no sensor data)."""
+        segments = sorted(
+            {
+                p.stem
+                for c in COMPONENTS
+                if (self.dataset_dir / c).is_dir()
+                for p in (self.dataset_dir / c).glob("*.parquet")
+            }
+        )
         out = []
-        for path in sorted((self.dataset_dir / "vehicle_pose").glob("*.parquet")):
-            segment = path.stem
-            timestamps = self._frame_timestamps(segment)
-            num_frames = len(timestamps[:: self.stride])
-            num_images = None
-            calib = self._path("camera_calibration", segment)
-            if calib.is_file():
-                names = _enum_names(_read(calib, [_CAM]), _CAM, CAMERA_NAMES, calib)
-                num_cams = sum(1 for n in names if self.cameras is None or n in self.cameras)
-                num_images = num_frames * num_cams
-            out.append(Scene(segment, self.name, self.split_name, num_frames, num_images))
+        for segment in segments:
+            num_frames = num_images = skipped = None
+            try:
+                timestamps = self._frame_timestamps(segment)
+                num_frames = len(self._selected(timestamps))
+                skipped = len(timestamps) - num_frames
+                calib = self._path("camera_calibration", segment)
+                if calib.is_file():
+                    names = _enum_names(_read(calib, [_CAM]), _CAM, CAMERA_NAMES, calib)
+                    num_cams = sum(1 for n in names if self.cameras is None or n in self.cameras)
+                    num_images = num_frames * num_cams
+            except DatasetError:  # frames() reports it for this segment
+                pass
+            out.append(Scene(segment, self.name, self.split_name, num_frames, num_images, skipped))
         return out
 
     def _frame_timestamps(self, segment: str) -> np.ndarray:
@@ -520,12 +548,25 @@ class WaymoAdapter(Adapter):
         table = _read(path, [_TS])
         return np.unique(table.column(_TS).to_numpy())
 
+    def _selected(self, timestamps: np.ndarray) -> list[int]:
+        """Positions (in the sorted frame timestamps) of the kept frames: ``rate_hz``, or every
+        ``stride``-th frame."""
+        if self.stride is not None:
+            return list(range(0, len(timestamps), self.stride))
+        return select_by_rate(timestamps, self.rate_hz)
+
     def vehicle_poses(self, segment: str) -> tuple[np.ndarray, np.ndarray]:
         """All 10 Hz frames of a segment: sorted ``key.frame_timestamp_micros`` (N,) int64 and
         ``world_from_vehicle`` (N, 4, 4) float64 (stored as float32 or float64)."""
         path = self._path("vehicle_pose", segment)
         if not path.is_file():
-            raise DatasetError(f"{path}: unknown Waymo segment {segment!r} (no vehicle_pose file)")
+            others = [c for c in COMPONENTS if self._path(c, segment).is_file()]
+            what = (
+                f"segment {segment!r} has {', '.join(others)} but no vehicle_pose file"
+                if others
+                else (f"unknown Waymo segment {segment!r} (no vehicle_pose file)")
+            )
+            raise DatasetError(f"{path}: missing Waymo v2 component file: {what}; download the vehicle_pose component")
         table = _read(path, [_TS, _VPOSE])
         timestamps = table.column(_TS).to_numpy()
         poses = _transforms(table, _VPOSE, path)
@@ -546,9 +587,14 @@ class WaymoAdapter(Adapter):
         meta_table = _read(img_path, _CAMERA_META_COLUMNS)
         cam_rows = self._camera_rows(meta_table, img_path)
 
-        for index, k in enumerate(range(0, len(vp_ts), self.stride)):
+        vp_path = self._path("vehicle_pose", scene_id)
+        for index, k in enumerate(self._selected(vp_ts)):
             ts = int(vp_ts[k])
-            T_world_vehicle = vp_T[k]
+            where = f"{vp_path}: frame {ts} world_from_vehicle"
+            try:
+                T_world_vehicle, frame_error = check.rigid(vp_T[k], where, "transform"), None
+            except DatasetError as exc:
+                T_world_vehicle, frame_error = np.eye(4), str(exc)
             images = _FrameImages(img_path, ts)
             cameras = []
             for cam_name, row in sorted(cam_rows.get(ts, {}).items(), key=lambda kv: _camera_order(kv[0])):
@@ -559,7 +605,7 @@ class WaymoAdapter(Adapter):
                         f"{self._path('camera_calibration', scene_id)}: no calibration for camera {cam_name}, "
                         f"which has images in {img_path}"
                     )
-                cameras.append(self._camera(scene_id, ts, cam_name, calibration[cam_name], row, images))
+                cameras.append(self._camera(scene_id, ts, cam_name, calibration[cam_name], row, images, img_path))
             yield Frame(
                 scene=scene_id,
                 index=index,
@@ -568,6 +614,7 @@ class WaymoAdapter(Adapter):
                 load_points=self._points_loader(scene_id, ts, T_world_vehicle),
                 T_world_ego=T_world_vehicle.copy(),
                 meta={"frame_timestamp_micros": ts, "T_world_vehicle": T_world_vehicle, "dataset": self.name},
+                error=frame_error,
             )
 
     def _camera_calibration(self, segment: str) -> dict[str, dict]:
@@ -588,17 +635,27 @@ class WaymoAdapter(Adapter):
         out = {}
         for i, cam in enumerate(names):
             f_u, f_v, c_u, c_v, k1, k2, p1, p2, k3 = (values[c][i] for c in intr)
-            if not (f_u > 0 and f_v > 0) or not widths[i] or not heights[i]:
-                raise DatasetError(f"{path}: camera {cam} has invalid intrinsics or size; re-download the file")
-            out[cam] = {
-                "K": np.array([[f_u, 0.0, c_u], [0.0, f_v, c_v], [0.0, 0.0, 1.0]]),
-                "distortion": np.array([k1, k2, p1, p2, k3]),
-                "T_ego_cam": extrinsics[i] @ T_WAYMOCAM_OPENCV,
-                "T_vehicle_waymocam": extrinsics[i],
+            if not widths[i] or not heights[i]:
+                raise DatasetError(f"{path}: camera {cam} has no image size; re-download the file")
+            entry: dict = {
                 "width": int(widths[i]),
                 "height": int(heights[i]),
                 "rolling_shutter_direction": ROLLING_SHUTTER_DIRECTIONS.get(int(directions[i] or 0), "UNKNOWN"),
+                "error": None,
             }
+            where = f"{path}: camera {cam}"
+            try:  # an invalid record is this camera's error (its rows), not the segment's
+                extrinsic = check.rigid(extrinsics[i], where, "extrinsic.transform")
+                entry.update(
+                    K=check.intrinsics([[f_u, 0.0, c_u], [0.0, f_v, c_v], [0.0, 0.0, 1.0]], where, "intrinsic"),
+                    distortion=check.distortion([k1, k2, p1, p2, k3], where, what="intrinsic k1, k2, p1, p2, k3"),
+                    T_ego_cam=extrinsic @ T_WAYMOCAM_OPENCV,
+                    T_vehicle_waymocam=extrinsic,
+                )
+            except DatasetError as exc:
+                entry.update(K=np.eye(3), distortion=None, T_ego_cam=np.eye(4), T_vehicle_waymocam=np.eye(4))
+                entry["error"] = f"{exc}; the row's geometry columns are placeholders (identity)"
+            out[cam] = entry
         return out
 
     @staticmethod
@@ -624,8 +681,18 @@ class WaymoAdapter(Adapter):
             }
         return rows
 
-    def _camera(self, segment: str, ts: int, name: str, calib: dict, row: dict, images: _FrameImages) -> Camera:
-        compensate = self.rolling_shutter and calib["rolling_shutter_direction"] in _ROLLING_DIRECTIONS
+    def _camera(
+        self, segment: str, ts: int, name: str, calib: dict, row: dict, images: _FrameImages, img_path: Path
+    ) -> Camera:
+        error = calib["error"]
+        T_world_ego = np.eye(4)
+        try:
+            T_world_ego = check.rigid(row["T_world_ego"], f"{img_path}: camera {name} at frame {ts}", "pose.transform")
+        except DatasetError as exc:
+            error = error or f"{exc}; the row's geometry columns are placeholders (identity)"
+        compensate = (
+            error is None and self.rolling_shutter and calib["rolling_shutter_direction"] in _ROLLING_DIRECTIONS
+        )
         camera = Camera(
             name=name,
             image_path=f"camera_image/{segment}.parquet#{ts}/{name}",
@@ -633,10 +700,11 @@ class WaymoAdapter(Adapter):
             height=calib["height"],
             K=calib["K"].copy(),
             T_ego_cam=calib["T_ego_cam"].copy(),
-            T_world_ego=row["T_world_ego"].copy(),
+            T_world_ego=T_world_ego,
             timestamp_us=int(round(row["pose_timestamp"] * 1e6)),
             read_bytes=lambda: images.get(name),
-            distortion=calib["distortion"].copy(),
+            distortion=None if calib["distortion"] is None else calib["distortion"].copy(),
+            error=error,
             meta={
                 "rolling_shutter": "compensated" if compensate else "global_approx",
                 "rolling_shutter_direction": calib["rolling_shutter_direction"],
@@ -676,10 +744,19 @@ class WaymoAdapter(Adapter):
         lo = _floats(table, f"{_LCAL}.beam_inclination.min")
         hi = _floats(table, f"{_LCAL}.beam_inclination.max")
         vals = table.column(f"{_LCAL}.beam_inclination.values").to_pylist()
-        return {
-            name: {"extrinsic": extrinsics[i], "min": lo[i], "max": hi[i], "values": vals[i]}
-            for i, name in enumerate(names)
-        }
+        out = {}
+        for i, name in enumerate(names):
+            where = f"{path}: laser {name}"
+            incl = [lo[i], hi[i], *(vals[i] or [])]
+            if not np.all(np.isfinite(np.asarray(incl, dtype=np.float64))):
+                raise check.GeometryError(f"{where}: beam_inclination (min, max, values) is not finite")
+            out[name] = {
+                "extrinsic": check.rigid(extrinsics[i], where, "extrinsic.transform"),
+                "min": lo[i],
+                "max": hi[i],
+                "values": vals[i],
+            }
+        return out
 
     def load_points(self, segment: str, timestamp_us: int, T_world_vehicle: np.ndarray) -> np.ndarray:
         """World-frame points (N, 3) of all selected lasers and returns of one frame."""
@@ -720,7 +797,7 @@ class WaymoAdapter(Adapter):
                 except ValueError as exc:
                     raise DatasetError(f"{lidar_path}: {what}: {exc} (calibration {calib_path})") from exc
                 chunks.append(points)
-        return np.concatenate(chunks, axis=0)
+        return check.finite_points(np.concatenate(chunks, axis=0))
 
     def _pose_images(self, segment: str, timestamp_us: int) -> dict[str, np.ndarray]:
         path = self._path("lidar_pose", segment)
