@@ -5,6 +5,7 @@ from __future__ import annotations
 import builtins
 import os
 import pickle
+import re
 import struct
 import sys
 import warnings
@@ -271,7 +272,7 @@ def test_navsim_layout_navsim_logs_is_accepted(tmp_path):
 
 def test_camera_subset_option_accepts_cli_string(fx):
     ad = open_adapter("openscene", fx.root, options={"cameras": "CAM_B0,CAM_F0", "cache_logs": "1"})
-    assert ad.effective_options() == {"cameras": ["CAM_B0", "CAM_F0"], "cache_logs": 1}
+    assert ad.effective_options() == {"cameras": ["CAM_B0", "CAM_F0"], "cache_logs": 1, "rate_hz": 2.0}
     assert ad.scenes()[0].num_images == 2 * 2
     assert [c.name for c in all_frames(ad)[0].cameras] == ["CAM_F0", "CAM_B0"]
 
@@ -300,8 +301,13 @@ def test_metadata_paths_escaping_the_root_are_refused(tmp_path):
     infos[1]["lidar_path"] = "../../meta_datas/mini/" + log + ".pkl"
     rewrite_pickle(fx.root / "meta_datas" / "mini" / f"{log}.pkl", infos)
     ad = OpenSceneAdapter(fx.root)
-    with pytest.raises(DatasetError, match="escapes the dataset root"):
-        next(iter(ad.frames(ad.scenes()[0].id)))
+    frame = next(iter(ad.frames(ad.scenes()[0].id)))  # that camera's row is the error, not the scene
+    bad = frame.cameras[0]
+    assert bad.name == "CAM_F0" and "escapes the dataset root" in bad.error
+    assert bad.image_path == "../../../../etc/passwd"
+    assert all(c.error is None for c in frame.cameras[1:])
+    with pytest.raises(DatasetError):
+        bad.read_bytes()  # never read
     with pytest.raises(DatasetError, match="escapes the dataset root"):
         next(iter(ad.frames(ad.scenes()[1].id))).load_points()
 
@@ -313,10 +319,12 @@ def test_malformed_camera_record_names_pickle_frame_and_field(tmp_path):
     infos[0]["cams"]["CAM_L1"]["cam_intrinsic"] = np.eye(2)
     rewrite_pickle(fx.root / "meta_datas" / "mini" / f"{log}.pkl", infos)
     ad = OpenSceneAdapter(fx.root)
-    with pytest.raises(
-        DatasetError, match=rf"{log}\.pkl: frame {infos[0]['token']} camera CAM_L1: 'cam_intrinsic' must be 3x3"
-    ):
-        next(iter(ad.frames(ad.scenes()[0].id)))
+    frame = next(iter(ad.frames(ad.scenes()[0].id)))
+    errors = {c.name: c.error for c in frame.cameras}
+    assert re.search(
+        rf"{log}\.pkl: frame {infos[0]['token']} camera CAM_L1: 'cam_intrinsic' must be 3x3", errors["CAM_L1"]
+    )
+    assert [n for n, e in errors.items() if e] == ["CAM_L1"]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -347,8 +355,12 @@ def test_malicious_pickle_is_refused_and_never_runs(tmp_path, payload, global_na
     fx = write_openscene_fixture(tmp_path / "os", frames=2, ground_points=10)
     evil = fx.root / "meta_datas" / "mini" / "0000-evil.pkl"
     evil.write_bytes(pickle.dumps([{"token": "x", "payload": payload(marker)}], protocol=pickle.HIGHEST_PROTOCOL))
-    with pytest.raises(UnsafePickleError, match=rf"{evil}: refusing to unpickle global {global_name}"):
-        OpenSceneAdapter(fx.root).scenes()
+    ad = OpenSceneAdapter(fx.root)
+    scenes = ad.scenes()  # the bad log is one failed pseudo-scene; the other logs' scenes are listed
+    assert [s.id for s in scenes][-1] == "0000-evil" and len(scenes) == 3
+    with pytest.raises(DatasetError, match=rf"{evil}: refusing to unpickle global {global_name}"):
+        next(ad.frames("0000-evil"))
+    assert len(list(ad.frames(scenes[0].id))) > 0
     with pytest.raises(DatasetError, match=global_name):
         safe_load(evil)
     for proto in range(0, pickle.HIGHEST_PROTOCOL + 1):

@@ -17,7 +17,8 @@ What it produces:
 * Scenes: frames grouped by ``scene_token`` across all log pickles of the split (a frame without
   a token starts a new scene where ``frame_idx`` stops increasing). ``Scene.id`` = ``scene_name``
   when it is unique, else the token. Frames are already 2 Hz (OpenScene keeps every 10th nuPlan
-  lidar_pc), so every pickle frame is a :class:`~labelgen.types.Frame`, ordered by timestamp.
+  lidar_pc), so at the default ``rate_hz`` (2.0, :mod:`labelgen.adapters.sampling`) every pickle
+  frame is a :class:`~labelgen.types.Frame`, ordered by timestamp; ``rate_hz=1`` keeps every other.
   Listing scenes reads only the pickles (cached per log, LRU of ``cache_logs`` logs); the scene
   index is cached on disk (``LABELGEN_CACHE_DIR``, default ``~/.cache/labelgen``) so that build
   workers do not re-read every pickle of the split.
@@ -40,7 +41,17 @@ What it produces:
   with a non-finite coordinate are dropped. ``lidar_path`` None (NAVSIM pickles) makes
   ``load_points`` raise a :class:`DatasetError` naming the frame token.
 
-Options (:class:`OpenSceneAdapter.Options`): ``cameras``, ``cache_logs``. There is no ``sweeps``
+Failures stay as small as they can: an unreadable or malformed log pickle (refused global,
+truncated, a frame without an integer timestamp) fails only its own scenes -- it is listed as one
+scene, id = the pickle's stem, whose :meth:`~OpenSceneAdapter.frames` raises the error -- and the
+other logs are labelled. Within a frame, a camera whose record is missing or invalid (``data_path``
+absent or escaping the root, ``sensor2lidar_rotation`` not a rotation, ``cam_intrinsic`` not a
+pinhole K with positive focal lengths, non-finite numbers) gets ``Camera.error`` (that row is an
+error row); an invalid ego pose (non-unit or NaN quaternion, non-finite translation) gives
+``Frame.error`` (identity placeholder pose; every row of the frame carries it). A 0-byte PCD is an
+error naming the file.
+
+Options (:class:`OpenSceneAdapter.Options`): ``cameras``, ``cache_logs``, ``rate_hz``. There is no ``sweeps``
 option: OpenScene ships one merged cloud per 2 Hz frame and no intermediate sweeps. Data identity:
 name, size and content sha256 of every log pickle of the split (:class:`IdentityDigest` caches the
 sha256 of large files on disk by path, size and mtime, so a trainval split is hashed once).
@@ -73,8 +84,10 @@ from labelgen.adapters import (
     register,
     resolve_inside,
 )
+from labelgen.adapters import validate as check
 from labelgen.adapters.pcd import read_pcd
 from labelgen.adapters.safe_pickle import safe_load
+from labelgen.adapters.sampling import rate_option, select_by_rate
 from labelgen.geometry import make_T, quat_to_rot, transform_points
 from labelgen.types import Camera, Frame, Scene
 
@@ -87,7 +100,7 @@ META_DIRS = ("meta_datas", "navsim_logs")  # OpenScene name first, then NAVSIM's
 _LIDAR2EGO_TOL_M = 1e-3
 _LIDAR2EGO_TOL_RAD = 1e-3
 _POSE_AGREE_TOL = 1e-3  # quaternion pose vs the 4x4 ``ego2global`` of the same frame
-_INDEX_VERSION = 1  # bump when _SceneEntry or the grouping rule changes
+_INDEX_VERSION = 2  # bump when _SceneEntry or the grouping rule changes
 
 
 # ------------------------------------------------------------------------------------------------
@@ -159,7 +172,12 @@ class _SceneEntry:
     name: str | None
     members: list[tuple[int, int]] = field(default_factory=list)  # (log index, position in its list)
     timestamps: list[int] = field(default_factory=list)
-    num_images: int = 0
+    images: list[int] = field(default_factory=list)  # selected cameras per member
+    error: str | None = None  # an unreadable log pickle: the pseudo-scene standing for its scenes
+
+
+def _no_image() -> bytes:
+    raise DatasetError("camera has an error: its image is not read")
 
 
 def _rotation_angle(R: np.ndarray) -> float:
@@ -191,6 +209,7 @@ class OpenSceneAdapter(Adapter):
             None, "cameras to use, e.g. CAM_F0,CAM_B0 (default: all in the pickle)"
         )
         cache_logs: int = option(8, "parsed log pickles kept in memory (LRU)", min=1)
+        rate_hz: float = rate_option("the pickle frames are 2 Hz already, which 2.0 all keeps")
 
     def __init__(
         self, root: str | Path, version: str | None = None, split: str | None = None, options: Options | None = None
@@ -220,6 +239,7 @@ class OpenSceneAdapter(Adapter):
             )
         self.cameras: tuple[str, ...] | None = self.options.cameras
         self.cache_logs: int = self.options.cache_logs
+        self.rate_hz: float = self.options.rate_hz
         self.log_paths: list[Path] = sorted(self.meta_dir.glob("*.pkl"))
         self._cache: OrderedDict[int, list[dict]] = OrderedDict()
         self._scenes: dict[str, _SceneEntry] | None = None
@@ -283,7 +303,8 @@ class OpenSceneAdapter(Adapter):
                     name=e["name"],
                     members=[tuple(m) for m in e["members"]],
                     timestamps=e["timestamps"],
-                    num_images=e["num_images"],
+                    images=e["images"],
+                    error=e["error"],
                 )
                 for e in data
             }
@@ -303,33 +324,20 @@ class OpenSceneAdapter(Adapter):
 
     def _build_index(self) -> dict[str, _SceneEntry]:
         by_token: dict[str, _SceneEntry] = {}
+        broken: list[_SceneEntry] = []
         for li, path in enumerate(self.log_paths):
-            infos = self._log(li)
-            prev_idx: int | None = None
-            run = 0
-            for pos, info in enumerate(infos):
-                token = info.get("scene_token")
-                fidx = info.get("frame_idx")
-                if not token:
-                    # No token: a scene ends where frame_idx stops increasing.
-                    if prev_idx is None or fidx is None or int(fidx) <= prev_idx:
-                        run += 1
-                    token = f"{path.stem}#{run}"
-                prev_idx = None if fidx is None else int(fidx)
-                token = str(token)
+            try:  # one unreadable log fails only its own scenes (one pseudo-scene per log, listed)
+                rows = self._log_rows(li, path)
+            except DatasetError as exc:
+                broken.append(_SceneEntry(id=path.stem, token=path.stem, name=None, error=str(exc)))
+                continue
+            for token, name, pos, timestamp, images in rows:
                 entry = by_token.get(token)
                 if entry is None:
-                    name = info.get("scene_name")
-                    entry = by_token[token] = _SceneEntry(id=token, token=token, name=str(name) if name else None)
+                    entry = by_token[token] = _SceneEntry(id=token, token=token, name=name)
                 entry.members.append((li, pos))
-                try:
-                    entry.timestamps.append(int(info["timestamp"]))
-                except (KeyError, TypeError, ValueError):
-                    raise DatasetError(
-                        f"{path}: frame {pos} (token {info.get('token')!r}) has no integer 'timestamp'"
-                    ) from None
-                cams = info.get("cams")
-                entry.num_images += len(self._camera_names(cams)) if isinstance(cams, dict) else 0
+                entry.timestamps.append(timestamp)
+                entry.images.append(images)
         names: dict[str, int] = {}
         for e in by_token.values():
             if e.name:
@@ -340,8 +348,49 @@ class OpenSceneAdapter(Adapter):
             order = np.argsort(np.asarray(e.timestamps), kind="stable")
             e.members = [e.members[k] for k in order]
             e.timestamps = [e.timestamps[k] for k in order]
+            e.images = [e.images[k] for k in order]
+            if e.id in scenes:  # cannot happen with unique tokens; never overwrite a scene silently
+                raise DatasetError(f"{self.meta_dir}: two scenes would get the id {e.id!r}; fix the log pickles")
+            scenes[e.id] = e
+        for e in broken:
+            if e.id in scenes:
+                e.id = f"{e.id}.pkl"
             scenes[e.id] = e
         return scenes
+
+    def _log_rows(self, li: int, path: Path) -> list[tuple[str, str | None, int, int, int]]:
+        """``(scene token, scene name, position, timestamp, selected cameras)`` of every frame of log
+        ``li``; a :class:`DatasetError` naming the pickle when it is unreadable or malformed."""
+        infos = self._log(li)
+        rows = []
+        prev_idx: int | None = None
+        run = 0
+        for pos, info in enumerate(infos):
+            token = info.get("scene_token")
+            fidx = info.get("frame_idx")
+            try:
+                fidx = None if fidx is None else int(fidx)
+                timestamp = int(info["timestamp"])
+            except (KeyError, TypeError, ValueError):
+                raise DatasetError(
+                    f"{path}: frame {pos} (token {info.get('token')!r}) has no integer 'timestamp' (or a "
+                    "non-integer 'frame_idx')"
+                ) from None
+            if not token:
+                # No token: a scene ends where frame_idx stops increasing.
+                if prev_idx is None or fidx is None or fidx <= prev_idx:
+                    run += 1
+                token = f"{path.stem}#{run}"
+            prev_idx = fidx
+            name = info.get("scene_name")
+            cams = info.get("cams")
+            images = len(self._camera_names(cams)) if isinstance(cams, dict) else 0
+            rows.append((str(token), str(name) if name else None, pos, timestamp, images))
+        return rows
+
+    def _kept(self, entry: _SceneEntry) -> list[int]:
+        """Positions (in the entry's time-ordered members) kept at ``rate_hz``."""
+        return select_by_rate(entry.timestamps, self.rate_hz)
 
     def _camera_names(self, cams: dict) -> list[str]:
         present = [c for c in CAMERA_ORDER if c in cams] + sorted(set(cams) - set(CAMERA_ORDER))
@@ -359,14 +408,28 @@ class OpenSceneAdapter(Adapter):
     # Public API
 
     def scenes(self) -> list[Scene]:
-        """Scenes of the split in log order (reads the log pickles only, never sensor data)."""
-        return [
-            Scene(id=e.id, dataset=self.name, split=self.split, num_frames=len(e.members), num_images=e.num_images)
-            for e in self._index().values()
-        ]
+        """Scenes of the split in log order (reads the log pickles only, never sensor data); an
+        unreadable log pickle is one scene (id = the pickle's stem) whose :meth:`frames` raises."""
+        out = []
+        for e in self._index().values():
+            if e.error is not None:
+                out.append(Scene(id=e.id, dataset=self.name, split=self.split))
+                continue
+            kept = self._kept(e)
+            out.append(
+                Scene(
+                    id=e.id,
+                    dataset=self.name,
+                    split=self.split,
+                    num_frames=len(kept),
+                    num_images=sum(e.images[k] for k in kept),
+                    skipped_frames=len(e.members) - len(kept),
+                )
+            )
+        return out
 
     def frames(self, scene_id: str) -> Iterator[Frame]:
-        """Every pickle frame of ``scene_id`` (already 2 Hz), in timestamp order."""
+        """The pickle frames of ``scene_id`` (already 2 Hz; ``rate_hz`` applies to them), in timestamp order."""
         scenes = self._index()
         if scene_id not in scenes:
             known = list(scenes)
@@ -374,7 +437,11 @@ class OpenSceneAdapter(Adapter):
                 f"{self.meta_dir}: no scene {scene_id!r} in split {self.split!r} (scene ids are scene_name or "
                 f"scene_token; {len(known)} scenes, e.g. {', '.join(known[:5])})"
             )
-        for index, (li, pos) in enumerate(scenes[scene_id].members):
+        entry = scenes[scene_id]
+        if entry.error is not None:
+            raise DatasetError(f"{entry.error} (all scenes of this log pickle fail; the other logs are labelled)")
+        for index, k in enumerate(self._kept(entry)):
+            li, pos = entry.members[k]
             yield self._frame(scene_id, index, li, pos)
 
     # --------------------------------------------------------------------------------------------
@@ -402,26 +469,32 @@ class OpenSceneAdapter(Adapter):
 
         warnings: list[str] = []
         timestamp = int(info["timestamp"])
-        if "ego2global_translation" in info or "ego2global_rotation" in info:
-            q = arr("ego2global_rotation", (4,))
-            if abs(np.linalg.norm(q) - 1.0) > 1e-3:
-                raise DatasetError(f"{where}: ego2global_rotation {q.tolist()} is not a unit quaternion (w, x, y, z)")
-            T_world_ego = make_T(quat_to_rot(q), arr("ego2global_translation", (3,)))
-            if info.get("ego2global") is not None:
-                M = arr("ego2global", (4, 4))
-                if np.abs(M - T_world_ego).max() > _POSE_AGREE_TOL:
-                    warnings.append(
-                        "ego2global (4x4) disagrees with ego2global_translation/rotation; the quaternion pose is used"
-                    )
-        else:
-            T_world_ego = arr("ego2global", (4, 4))  # only the matrix form is present
-        warnings += self._check_lidar2ego(info, arr)
+        frame_error = None
+        try:  # an invalid ego pose is this frame's error (identity placeholder), not the scene's
+            if "ego2global_translation" in info or "ego2global_rotation" in info:
+                R = check.quat_rotation(arr("ego2global_rotation", (4,)), where, "ego2global_rotation (w, x, y, z)")
+                T_world_ego = make_T(R, arr("ego2global_translation", (3,)))
+                if info.get("ego2global") is not None:
+                    M = arr("ego2global", (4, 4))
+                    if np.abs(M - T_world_ego).max() > _POSE_AGREE_TOL:
+                        warnings.append(
+                            "ego2global (4x4) disagrees with ego2global_translation/rotation; the quaternion pose is used"
+                        )
+            else:
+                T_world_ego = check.rigid(arr("ego2global", (4, 4)), where, "ego2global")  # only the matrix form
+        except DatasetError as exc:
+            T_world_ego, frame_error = np.eye(4), str(exc)
+        try:
+            warnings += self._check_lidar2ego(info, arr)
+        except DatasetError as exc:  # lidar2ego is only checked, never applied
+            warnings.append(f"lidar2ego is malformed and ignored ({exc})")
 
         cams = info.get("cams")
         if not isinstance(cams, dict):
             raise DatasetError(f"{where} lacks the 'cams' dict; the pickle is not OpenScene v1.1 metadata")
         cameras = [
-            self._camera(li, name, cams[name], token, timestamp, T_world_ego, arr) for name in self._camera_names(cams)
+            self._camera(li, name, cams[name], token, timestamp, T_world_ego, arr, frame_error)
+            for name in self._camera_names(cams)
         ]
         if len(cameras) < len(CAMERA_ORDER) and self.cameras is None:
             warnings.append(f"only {len(cameras)} of the 8 OpenScene cameras in 'cams'")
@@ -450,6 +523,7 @@ class OpenSceneAdapter(Adapter):
             T_world_ego=T_world_ego.copy(),
             warnings=warnings,
             meta=meta,
+            error=frame_error,
         )
 
     def _check_lidar2ego(self, info: dict, arr: Callable[..., np.ndarray]) -> list[str]:
@@ -478,46 +552,57 @@ class OpenSceneAdapter(Adapter):
         timestamp: int,
         T_world_ego: np.ndarray,
         arr: Callable[..., np.ndarray],
+        frame_error: str | None = None,
     ) -> Camera:
+        """One camera of a frame; any problem with its record (missing or invalid calibration, a bad
+        ``data_path``) is ``Camera.error`` naming the pickle, frame and field: that row is an error
+        row, the other cameras of the frame are labelled."""
+        pkl = self.log_paths[li]
         what = f" camera {name}"
-        if not isinstance(rec, dict):
-            raise DatasetError(
-                f"{self.log_paths[li]}: frame {token} camera {name}: expected a dict, got {type(rec).__name__}"
-            )
-        R = arr("sensor2lidar_rotation", (3, 3), rec, what)
-        if abs(np.linalg.det(R) - 1.0) > 1e-3 or np.abs(R.T @ R - np.eye(3)).max() > 1e-3:
-            raise DatasetError(
-                f"{self.log_paths[li]}: frame {token}{what}: sensor2lidar_rotation is not a rotation matrix (det "
-                f"{np.linalg.det(R):.4f})"
-            )
-        T_ego_cam = make_T(R, arr("sensor2lidar_translation", (3,), rec, what))
-        K = arr("cam_intrinsic", (3, 3), rec, what)
-        dist = arr("distortion", (5,), rec, what) if rec.get("distortion") is not None else None
-        if dist is not None and not np.any(dist):
-            dist = None
-        rel = rec.get("data_path")
-        if not isinstance(rel, str) or not rel:
-            raise DatasetError(f"{self.log_paths[li]}: frame {token}{what} has no 'data_path'")
-        path = resolve_inside(self.blobs, rel, f"{name} image")
-        size = image_size(path)
-        if size is None:
-            # Missing/corrupt image: read_bytes (or decoding) reports it per image; keep the
-            # camera's size from another frame of this log so the row still has sane geometry.
-            size = self._sizes.get((li, name), (0, 0))
-        else:
-            self._sizes[(li, name)] = size
+        image_path = f"{pkl.relative_to(self.root).as_posix()}#{token}/{name}"  # until data_path is known
+        width = height = 0
+        K, T_ego_cam, dist, path = np.eye(3), np.eye(4), None, None
+        error = frame_error
+        try:
+            if not isinstance(rec, dict):
+                raise DatasetError(f"{pkl}: frame {token} camera {name}: expected a dict, got {type(rec).__name__}")
+            rel = rec.get("data_path")
+            if not isinstance(rel, str) or not rel:
+                raise DatasetError(f"{pkl}: frame {token}{what} has no 'data_path'")
+            image_path = rel
+            path = resolve_inside(self.blobs, rel, f"{name} image")
+            image_path = os.path.relpath(path, self.root.resolve()).replace(os.sep, "/")
+            where = f"{pkl}: frame {token}{what}"
+            R = check.rotation(arr("sensor2lidar_rotation", (3, 3), rec, what), where, "sensor2lidar_rotation")
+            T_ego_cam = make_T(R, arr("sensor2lidar_translation", (3,), rec, what))
+            K = check.intrinsics(arr("cam_intrinsic", (3, 3), rec, what), where, "cam_intrinsic")
+            dist = arr("distortion", (5,), rec, what) if rec.get("distortion") is not None else None
+            if dist is not None and not np.any(dist):
+                dist = None
+        except DatasetError as exc:
+            error = error or f"{exc}; the row's geometry columns are placeholders (identity)"
+        if path is not None:
+            size = image_size(path)
+            if size is None:
+                # Missing/corrupt image: read_bytes (or decoding) reports it per image; keep the
+                # camera's size from another frame of this log so the row still has sane geometry.
+                size = self._sizes.get((li, name), (0, 0))
+            else:
+                self._sizes[(li, name)] = size
+            width, height = size
         return Camera(
             name=name,
-            image_path=os.path.relpath(path, self.root.resolve()).replace(os.sep, "/"),
-            width=size[0],
-            height=size[1],
+            image_path=image_path,
+            width=width,
+            height=height,
             K=K,
             T_ego_cam=T_ego_cam,
             T_world_ego=T_world_ego,
             timestamp_us=timestamp,
-            read_bytes=self._bytes_reader(path, token),
+            read_bytes=self._bytes_reader(path, token) if path is not None else _no_image,
             distortion=dist,
             meta={"static_pose": True, "frame_token": token},
+            error=error,
         )
 
     def _bytes_reader(self, path: Path, token: str) -> Callable[[], bytes]:
@@ -551,12 +636,13 @@ class OpenSceneAdapter(Adapter):
                     f"{path}: LiDAR file not found ({where}); download the sensor_blobs of split {split!r} "
                     "(lidar archives)"
                 )
+            check.require_nonempty(path, f"LiDAR file ({where})", f"download the sensor_blobs of split {split!r} again")
             cols = read_pcd(path)
             missing = [k for k in ("x", "y", "z") if k not in cols]
             if missing:
                 raise DatasetError(f"{path}: PCD has no field(s) {missing} (FIELDS: {' '.join(cols)})")
             P = np.column_stack([cols["x"], cols["y"], cols["z"]]).astype(np.float64)
-            P = P[np.isfinite(P).all(axis=1)]  # PCL marks invalid returns with NaN
+            P = check.finite_points(P)  # PCL marks invalid returns with NaN
             return transform_points(T_world_ego, P)
 
         return load
