@@ -2,8 +2,9 @@
 
 Public: :class:`LabelSet` (``scenes``, ``rows``, ``decode_depth``, ``decode_lidar``, ``read_image``,
 ``point_map``, ``reference_pose``, ``frame_poses``, ``scene_table``, ``stats``), :class:`Row`,
-:class:`ReadStats`, :class:`ReaderError`, :class:`SchemaVersionError`, ``SUPPORTED_SCHEMA_VERSIONS``,
-``BLOB_COLUMNS``, :func:`row_K`, :func:`row_T`.
+:class:`ReadStats`, :class:`ReaderError`, :class:`ManifestError`, :class:`IntegrityError`,
+:class:`SchemaVersionError`, ``SUPPORTED_SCHEMA_VERSIONS``, ``BLOB_COLUMNS``, :func:`row_K`, :func:`row_T`,
+:func:`geometry_finite`, :func:`manifest_problems`.
 
 A build (schema version 2) keeps, per scene, a **label shard** ``OUT/shards/<name>.parquet``
 (identity, geometry, depth blobs, alignment, metrics, error) and a small **verdict table**
@@ -12,11 +13,27 @@ A build (schema version 2) keeps, per scene, a **label shard** ``OUT/shards/<nam
 columns of its shard plus the *current* verdict columns, so re-judging a build (new thresholds,
 ``labelgen build --refilter``) changes what ``accepted_only=True`` selects without touching a shard.
 
-``LabelSet(OUT)`` trusts nothing it has not checked: the manifest must exist and carry a supported
-``schema_version``, every shard and verdict table it lists must exist with the recorded size, and
-every shard's own Parquet metadata (key ``labelgen``) must carry a supported ``schema_version``
-(only footers are read for this). A folder of an older schema version is refused with a one-line
-message naming ``labelgen upgrade OUT``. Rows come back as :class:`Row` mappings; the blob columns
+``LabelSet(OUT)`` trusts nothing it has not checked. By default it checks what is cheap (no file
+is hashed, no data page read; stat calls, one listing of ``OUT/records`` and the shard footers):
+
+* the manifest carries a supported ``schema_version`` and is consistent with itself
+  (:func:`manifest_problems`: well-formed entries at their scene's file name, never a path outside
+  ``OUT/shards`` / ``OUT/verdicts``; no scene listed twice; totals, patterns and rules equal the
+  sums over the entries; hashes of some entry);
+* its scenes are exactly those with a record in ``OUT/records`` (an entry dropped from the
+  manifest, or a build still running, is refused);
+* every shard and verdict table of the scenes opened exists with the listed size, and every
+  shard's footer (key ``labelgen``) carries a supported ``schema_version``, its scene and the listed
+  row count.
+
+``verify=True`` (also ``Clips(verify=True)``) adds the expensive part: the sha256 of every shard
+and verdict table opened, the manifest entries against the scenes' records, the label and verdict
+hashes and the thresholds in the footers against the manifest, and the counts of every verdict
+table against its entry. Every refusal is one line naming the file and the fix
+(:class:`ManifestError`, :class:`IntegrityError`, :class:`SchemaVersionError`); a folder of an
+older schema version is refused naming ``labelgen upgrade OUT``. ``labelgen verify OUT`` checks
+everything (every blob decoded, all scenes) and lists every problem instead of the first.
+Rows come back as :class:`Row` mappings; the blob columns
 (``depth``, ``lidar_depth``, ``image``) are fetched from Parquet only when a row's blob is accessed,
 one row group's column chunk at a time (cached), so listing or filtering rows never reads label
 bytes. A scene's verdict table (a few kilobytes) is read once, when the scene's rows are first
@@ -41,8 +58,11 @@ not provide it) fall back to ``T_world_ego`` of the frame's first camera row in 
 
 from __future__ import annotations
 
+import json
 import math
-from collections import OrderedDict
+import os
+import stat
+from collections import Counter, OrderedDict
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,19 +87,23 @@ from labelgen.manifests.schema import (
     VERDICT_FIELDS,
     verdict_schema,
 )
-from labelgen.manifests.shards import META_KEY, file_sha256
-from labelgen.manifests.store import FolderSchemaError, check_schema
+from labelgen.manifests.shards import META_KEY, file_sha256, shard_name
+from labelgen.manifests.store import RECORDS_DIR, FolderSchemaError, check_schema, verdict_summary
 
 __all__ = [
     "LabelSet",
     "Row",
     "ReadStats",
     "ReaderError",
+    "ManifestError",
+    "IntegrityError",
     "SchemaVersionError",
     "SUPPORTED_SCHEMA_VERSIONS",
     "BLOB_COLUMNS",
     "row_K",
     "row_T",
+    "geometry_finite",
+    "manifest_problems",
 ]
 
 SUPPORTED_SCHEMA_VERSIONS: tuple[int, ...] = READABLE_SCHEMA_VERSIONS
@@ -96,6 +120,19 @@ _BLOB_CACHE_ENTRIES = 8  # (shard, row group, column) chunks kept; a clip touche
 
 class ReaderError(LabelgenError, ValueError):
     """A build folder, shard or row cannot be read as asked; the message names the file and the fix."""
+
+
+class ManifestError(ReaderError):
+    """``manifest.json`` contradicts itself or ``OUT/records``: a malformed or duplicated entry, a
+    path outside ``OUT/shards`` / ``OUT/verdicts``, totals, patterns or rules that are not the sums
+    over the entries, a scene dropped from the entries. The message names the field and the fix
+    (usually ``labelgen manifest OUT``, which rewrites it from the records)."""
+
+
+class IntegrityError(ReaderError):
+    """A listed file is not what the manifest says: missing, another size, another row count or
+    scene, another sha256 or hashes in its metadata (``verify=True``). The message names the file
+    and how to rebuild it."""
 
 
 class SchemaVersionError(ReaderError, FolderSchemaError):
@@ -224,6 +261,8 @@ class _Shard:
     rows: int
     verdict_path: Path
     verdict_rel: str
+    entry: dict[str, Any]
+    verdict_entry: dict[str, Any]
 
 
 @dataclass
@@ -231,6 +270,7 @@ class _Verdicts:
     """A scene's verdict columns, aligned with its shard's rows (index = row number in the file)."""
 
     columns: dict[str, list[Any]]
+    meta: dict[str, Any]
 
     def table(self) -> pa.Table:
         return pa.table({k: pa.array(v, type=_VERDICT_TYPES[k]) for k, v in self.columns.items()})
@@ -244,11 +284,14 @@ class LabelSet:
         image_root: where the dataset images live, overriding the ``root`` recorded in the shards
             (e.g. the dataset mounted at another path on a training cluster); unused for rows
             whose images were embedded (``labelgen build --embed-images``).
-        verify: also check the sha256 of every shard and verdict table against the manifest
-            (reads every file fully).
+        verify: also check the sha256 of every shard and verdict table opened, their records, the
+            hashes and thresholds in their footers and the verdict counts (reads every file fully;
+            the default checks read only footers and stat the files).
         scenes: open only these scenes (their shards and verdict tables); others are not touched.
 
-    Raises :class:`ReaderError` (or :class:`SchemaVersionError`) naming the file and the fix.
+    Raises :class:`ReaderError` (:class:`ManifestError`, :class:`IntegrityError`,
+    :class:`SchemaVersionError`) naming the file and the fix. Rows with non-finite geometry give no
+    points (:func:`geometry_finite`).
     A LabelSet is picklable (open files are not carried), so it can go to DataLoader workers.
     """
 
@@ -273,93 +316,91 @@ class LabelSet:
         except FolderSchemaError as exc:
             raise SchemaVersionError(str(exc)) from None
         self.stats = ReadStats()
-        verdict_entries = self._verdict_entries()
-        entries = self.manifest.get("shards")
-        if not isinstance(entries, list):
-            raise ReaderError(
-                f"{manifest_path}: has no 'shards' list; rebuild it with `labelgen build --out {self.out}`"
+        self.verified = bool(verify)
+        # 1. The manifest against itself (no file is opened): entries, paths, duplicates, sums.
+        problems = manifest_problems(self.manifest, self.out)
+        if problems:
+            more = (
+                f" (and {len(problems) - 1} more; `labelgen verify {self.out}` lists them)" if len(problems) > 1 else ""
             )
+            raise ManifestError(f"{manifest_path}: {problems[0]}{more}")
+        entries: list[dict[str, Any]] = self.manifest["shards"]
+        verdict_entries = {e["scene"]: e for e in self.manifest["verdicts"]}
         wanted = None if scenes is None else list(dict.fromkeys([scenes] if isinstance(scenes, str) else scenes))
-        self._shards: list[_Shard] = []
-        self._by_scene: dict[str, int] = {}
-        for entry in entries:
-            if not isinstance(entry, dict):
-                raise ReaderError(f"{manifest_path}: a shard entry is not an object ({entry!r}); rebuild the manifest")
-            listed = [s for s in entry.get("scenes") or [] if isinstance(s, str)]
-            if wanted is not None and not set(listed) & set(wanted):
-                continue
-            shard = self._open_shard(entry, verdict_entries, verify)
-            if shard.scene in self._by_scene:
-                raise ReaderError(
-                    f"{manifest_path}: scene {shard.scene!r} appears in two shards "
-                    f"({self._shards[self._by_scene[shard.scene]].rel}, {shard.rel}); rebuild the manifest"
-                )
-            self._by_scene[shard.scene] = len(self._shards)
-            self._shards.append(shard)
         if wanted is not None:
-            unknown = [s for s in wanted if s not in self._by_scene]
+            known = [e["scenes"][0] for e in entries]
+            unknown = [s for s in wanted if s not in set(known)]
             if unknown:
-                known = [s for e in entries if isinstance(e, dict) for s in e.get("scenes") or []]
                 raise ReaderError(
                     f"{self.out}: no scene {', '.join(map(repr, unknown))} in the build ({len(known)} scenes, e.g. "
                     f"{', '.join(map(str, known[:3]))})"
                 )
+        # 2. Every file of the scenes opened: present with its listed size (a stat), the shard's
+        #    footer (schema version, kind, scene, row count); with verify, every byte (sha256).
+        self._shards: list[_Shard] = []
+        self._by_scene: dict[str, int] = {}
+        for entry in entries:
+            if wanted is not None and entry["scenes"][0] not in wanted:
+                continue
+            shard = self._open_shard(entry, verdict_entries, verify)
+            self._by_scene[shard.scene] = len(self._shards)
+            self._shards.append(shard)
+        # 3. The manifest against OUT/records (one directory listing): no scene dropped or added.
+        self._check_records()
         self._files: dict[int, pq.ParquetFile] = {}
         self._blob_cache: OrderedDict[tuple[int, int, str], pa.Array] = OrderedDict()
         self._verdicts: dict[int, _Verdicts] = {}
         self._scene_tables: dict[str, pa.Table] = {}
         self._frame_poses: dict[str, dict[int, np.ndarray]] = {}
+        if verify:
+            for sid in range(len(self._shards)):
+                self._verify_scene(sid)
 
     # -- opening and checking ---------------------------------------------------------------
-    def _verdict_entries(self) -> dict[str, dict[str, Any]]:
-        """The manifest's verdict-table entries by scene."""
-        manifest_path = self.out / MANIFEST_NAME
-        by_scene: dict[str, dict[str, Any]] = {}
-        for entry in self.manifest.get("verdicts") or []:
-            scene = entry.get("scene") if isinstance(entry, dict) else None
-            if not isinstance(scene, str) or not isinstance(entry.get("path"), str):
-                raise ReaderError(
-                    f"{manifest_path}: a verdict entry has no 'scene' or 'path' ({entry!r}); rebuild the manifest"
-                )
-            if scene in by_scene:
-                raise ReaderError(
-                    f"{manifest_path}: scene {scene!r} has two verdict tables ({by_scene[scene]['path']}, "
-                    f"{entry['path']}); rebuild the manifest"
-                )
-            by_scene[scene] = entry
-        return by_scene
-
     def _check_file(self, path: Path, entry: dict[str, Any], what: str, verify: bool) -> None:
-        if not path.is_file():
-            raise ReaderError(
+        """A listed file: present with the listed size (one stat); with ``verify``, its sha256."""
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            st = None
+        if st is None or not stat.S_ISREG(st.st_mode):
+            raise IntegrityError(
                 f"{path}: listed in {self.out / MANIFEST_NAME} but missing; re-run `labelgen build` on this "
                 f"folder (it resumes and rewrites the manifest)"
             )
-        size = path.stat().st_size
-        if entry.get("bytes") is not None and int(entry["bytes"]) != size:
-            raise ReaderError(
-                f"{path}: {size} bytes but the manifest records {entry['bytes']}; the {what} changed after the "
-                f"manifest was written (re-run `labelgen build` to rewrite it)"
+        if st.st_size != entry["bytes"]:
+            raise IntegrityError(
+                f"{path}: {st.st_size} bytes but the manifest records {entry['bytes']}; the {what} changed after the "
+                f"manifest was written (re-run `labelgen build` to rebuild its scene and rewrite the manifest)"
             )
-        if verify and entry.get("sha256") and file_sha256(path) != entry["sha256"]:
-            raise ReaderError(f"{path}: sha256 differs from the manifest; the {what} is corrupt, rebuild its scene")
+        if verify and file_sha256(path) != entry["sha256"]:
+            raise IntegrityError(
+                f"{path}: sha256 differs from the manifest's (same size: bytes changed in place); the {what} is "
+                f"corrupt: delete it and re-run `labelgen build` to rebuild its scene"
+            )
 
     def _open_shard(self, entry: dict[str, Any], verdicts: dict[str, dict[str, Any]], verify: bool) -> _Shard:
-        manifest_path = self.out / MANIFEST_NAME
-        rel = entry.get("path")
-        if not isinstance(rel, str):
-            raise ReaderError(f"{manifest_path}: a shard entry has no 'path'; rebuild the manifest")
+        rel = entry["path"]
+        scene = entry["scenes"][0]
         path = self.out / rel
         self._check_file(path, entry, "shard", verify)
         try:
             pf = pq.ParquetFile(path)
         except (OSError, pa.ArrowException) as exc:
-            raise ReaderError(f"{path}: not a readable Parquet file ({exc}); rebuild its scene") from None
+            raise IntegrityError(
+                f"{path}: not a readable Parquet file ({exc}); delete it and re-run `labelgen build`"
+            ) from None
         meta = _labelgen_meta(pf, path)
         try:
             check_schema(meta, path)
         except FolderSchemaError as exc:
             raise SchemaVersionError(str(exc)) from None
+        rebuild = f"delete it and re-run `labelgen build` to rebuild scene {scene!r}"
+        if meta.get("kind", "labels") != "labels" or meta.get("scene", scene) != scene:
+            raise IntegrityError(
+                f"{path}: not the label shard of scene {scene!r} (metadata kind {meta.get('kind')!r}, scene "
+                f"{meta.get('scene')!r}); {rebuild}"
+            )
         names = pf.schema_arrow.names
         missing = [c for c in REQUIRED_COLUMNS if c not in names]
         if missing:
@@ -374,14 +415,9 @@ class LabelSet:
             n = md.row_group(g).num_rows
             sizes.append(n)
             acc += n
-        listed = entry.get("scenes") or [meta.get("scene")]
-        scene = str(meta.get("scene", listed[0]))
-        ventry = verdicts.get(scene)
-        if ventry is None:
-            raise ReaderError(
-                f"{manifest_path}: no verdict table listed for scene {scene!r} ({rel}); re-judge with "
-                f"`labelgen build --out {self.out} --refilter` (it rewrites the manifest)"
-            )
+        if acc != md.num_rows or acc != entry["rows"]:
+            raise IntegrityError(f"{path}: {md.num_rows} rows but the manifest records {entry['rows']}; {rebuild}")
+        ventry = verdicts[scene]
         vpath = self.out / ventry["path"]
         self._check_file(vpath, ventry, "verdict table", verify)
         return _Shard(
@@ -397,7 +433,101 @@ class LabelSet:
             rows=acc,
             verdict_path=vpath,
             verdict_rel=ventry["path"],
+            entry=entry,
+            verdict_entry=ventry,
         )
+
+    def _check_records(self) -> None:
+        """The scenes of the manifest (built and failed) are exactly those with a record in
+        ``OUT/records``: one directory listing, no record is read."""
+        manifest_path = self.out / MANIFEST_NAME
+        folder = self.out / RECORDS_DIR
+        try:
+            names = {e.name[: -len(".json")] for e in os.scandir(folder) if e.name.endswith(".json")}
+        except FileNotFoundError:
+            raise ManifestError(
+                f"{folder}: missing; a build folder of schema version 2 has a record per scene next to "
+                f"{manifest_path.name} (an incomplete copy?): copy OUT/records too, or re-run `labelgen build`"
+            ) from None
+        built = {shard_name(e["scenes"][0]): e["scenes"][0] for e in self.manifest["shards"]}
+        failed = {shard_name(f["scene"]): f["scene"] for f in self.manifest.get("failed_scenes") or []}
+        listed = {**built, **failed}
+        unlisted = sorted(names - set(listed))
+        if unlisted:
+            raise ManifestError(
+                f"{manifest_path}: {len(unlisted)} scene record(s) in {RECORDS_DIR}/ are not in the manifest (e.g. "
+                f"{RECORDS_DIR}/{unlisted[0]}.json): an entry was dropped, or a build is still running; once every "
+                f"job has finished, rewrite it with `labelgen manifest {self.out}`"
+            )
+        unrecorded = sorted(set(listed) - names)
+        if unrecorded:
+            raise ManifestError(
+                f"{manifest_path}: lists scene {listed[unrecorded[0]]!r} but {RECORDS_DIR}/{unrecorded[0]}.json is "
+                f"missing ({len(unrecorded)} scene(s) without a record); re-run `labelgen build` on this folder (it "
+                "rebuilds them and rewrites the manifest)"
+            )
+
+    def _verify_scene(self, sid: int) -> None:
+        """``verify=True``, after both files of the scene were re-hashed: the record, the footers'
+        hashes and thresholds, and the counts of the verdict table agree with the manifest."""
+        shard = self._shards[sid]
+        entry, ventry = shard.entry, shard.verdict_entry
+        rpath = self.out / RECORDS_DIR / f"{shard_name(shard.scene)}.json"
+        redo = f"re-run `labelgen build` on {self.out} (it rebuilds the scene and rewrites the manifest)"
+        rewrite = f"rewrite the manifest from the records with `labelgen manifest {self.out}`"
+        try:
+            rec = json.loads(rpath.read_text())
+        except (OSError, ValueError) as exc:
+            raise IntegrityError(f"{rpath}: unreadable scene record ({exc}); delete it and {redo}") from None
+        if not isinstance(rec, dict) or rec.get("scene") != shard.scene or rec.get("status") != "built":
+            raise IntegrityError(f"{rpath}: not the record of built scene {shard.scene!r}; delete it and {redo}")
+        for what, listed, recorded in (
+            ("shard", entry, {**(rec.get("shard") or {}), "label_sha256": rec.get("label_sha256")}),
+            ("verdicts", ventry, rec.get("verdicts") or {}),
+        ):
+            for key in _RECORDED_KEYS[what]:
+                value = listed.get(key)
+                if key in listed and recorded.get(key) != value:
+                    raise ManifestError(
+                        f"{self.out / MANIFEST_NAME}: {what} entry of scene {shard.scene!r} has {key} "
+                        f"{_short(value)}, its record {rpath.name} {_short(recorded.get(key))}; {rewrite}"
+                    )
+        label_sha = shard.meta.get("label_sha256")
+        if label_sha != entry.get("label_sha256"):
+            raise IntegrityError(
+                f"{shard.path}: label_sha256 {_short(label_sha)} in its metadata, the manifest lists "
+                f"{_short(entry.get('label_sha256'))}; {redo}"
+            )
+        verdicts = self._scene_verdicts(sid)  # checks the verdict footer's schema, kind, scene, keys
+        vmeta = verdicts.meta
+        fix = f"re-judge with `labelgen build --out {self.out} --refilter`"
+        if vmeta.get("verdict_sha256") != ventry.get("verdict_sha256"):
+            raise IntegrityError(
+                f"{shard.verdict_path}: judged with verdict_sha256 {_short(vmeta.get('verdict_sha256'))}, the "
+                f"manifest lists {_short(ventry.get('verdict_sha256'))}; {fix}"
+            )
+        if vmeta.get("label_sha256", label_sha) != label_sha:
+            raise IntegrityError(
+                f"{shard.verdict_path}: judged labels of label_sha256 {_short(vmeta.get('label_sha256'))}, its shard "
+                f"has {_short(label_sha)} (stale verdicts); {fix}"
+            )
+        if vmeta.get("verdict_sha256") == self.manifest.get("verdict_sha256") and vmeta.get(
+            "thresholds"
+        ) != self.manifest.get("thresholds"):
+            raise ManifestError(
+                f"{self.out / MANIFEST_NAME}: thresholds {self.manifest.get('thresholds')} differ from those "
+                f"{shard.verdict_path.name} was judged with ({vmeta.get('thresholds')}) under the same verdict_sha256; "
+                f"{rewrite}"
+            )
+        errors = self._file(sid).read(columns=["error"]).column("error").is_valid().to_pylist()
+        rows = ({k: verdicts.columns[k][i] for k in VERDICT_FIELDS} for i in range(len(errors)))
+        counts = verdict_summary(rows, errors)
+        for key, value in counts.items():
+            if key in ventry and ventry[key] != value:
+                raise ManifestError(
+                    f"{self.out / MANIFEST_NAME}: verdict entry of scene {shard.scene!r} says {key} "
+                    f"{ventry[key]}, {shard.verdict_path.name} holds {value}; {redo}"
+                )
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -473,7 +603,7 @@ class LabelSet:
                     f"shard does not hold); the verdict table is stale, {fix}"
                 )
             aligned = {k: [v[i] for i in take] for k, v in columns.items()}
-        verdicts = self._verdicts[sid] = _Verdicts(aligned)
+        verdicts = self._verdicts[sid] = _Verdicts(aligned, meta)
         return verdicts
 
     # -- listing ------------------------------------------------------------------------------
@@ -750,6 +880,10 @@ class LabelSet:
     ) -> np.ndarray:
         """(H, W, 3) float64 points of every pixel of the row's label in ``frame``; NaN where no depth.
 
+        A row whose geometry is not finite (:func:`geometry_finite`: ``K``, ``T_ego_cam``,
+        ``T_world_ego``, ``frame_T_world_ego``, distortion) gives NaN everywhere, and so does any
+        pixel whose point is not finite (a non-finite reference pose): NaN means "no point".
+
         ``source`` is ``"depth"`` (the dense label) or ``"lidar_depth"``; ``depth`` overrides both
         (an (H, W) z-depth of this camera). Pixel centres and the row's distortion are used, so
         projecting the camera-frame points with ``K`` lands exactly on the pixel centres.
@@ -758,12 +892,18 @@ class LabelSet:
             if source not in ("depth", "lidar_depth"):
                 raise ReaderError(f"point_map source must be 'depth' or 'lidar_depth', not {source!r}")
             depth = self._decode(row, source)
+        if frame not in POINT_FRAMES:
+            raise ReaderError(f"point frame {frame!r} is not one of {', '.join(POINT_FRAMES)}")
+        if not geometry_finite(row):
+            # A non-finite K or pose places no point anywhere: every pixel is "no depth".
+            return np.full((*depth.shape, 3), np.nan)
         T = self.T_frame_cam(row, frame)
         pts = unproject_depth(depth, row_K(row), _distortion(row))
         if frame != "camera":
             # cv2.transform: one C pass over (N, 3) float64; numpy's thin matmul is several times slower.
             pts = cv2.transform(pts.reshape(-1, 1, 3), np.ascontiguousarray(T[:3, :4])).reshape(pts.shape)
-        pts[~(depth > 0)] = np.nan
+        # No depth, or a point that is not finite (e.g. a non-finite reference pose of the scene).
+        pts[~((depth > 0) & np.isfinite(pts).all(axis=-1))] = np.nan
         return pts
 
 
@@ -839,3 +979,217 @@ def _row_mask(table: pa.Table, preds: list[tuple[str, set | None]]) -> np.ndarra
         arr = m.to_numpy(zero_copy_only=False)
         mask = arr if mask is None else mask & arr
     return mask
+
+
+# --- the manifest against itself ------------------------------------------------------------------
+
+_COUNT_KEYS = ("accepted", "rejected", "errors")
+_TOTAL_KEYS = ("scenes", "images", *_COUNT_KEYS, "failed_scenes")
+# What a manifest entry copies from its scene's record (checked with verify=True).
+_RECORDED_KEYS = {
+    "shard": ("path", "rows", "bytes", "sha256", "label_sha256"),
+    "verdicts": ("path", "rows", "bytes", "sha256", "verdict_sha256", *_COUNT_KEYS, "patterns", "rules"),
+}
+
+
+def _count(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _counter(value: Any) -> bool:
+    return isinstance(value, dict) and all(isinstance(k, str) and _count(v) for k, v in value.items())
+
+
+def _short(value: Any) -> str:
+    return f"{value[:12]}..." if isinstance(value, str) and len(value) > 16 else repr(value)
+
+
+def _entry_path_problem(rel: Any, folder: str) -> str | None:
+    """Why ``rel`` is not a plain ``<folder>/<name>.parquet`` inside OUT (lexically: no file is touched)."""
+    if not isinstance(rel, str) or not rel:
+        return "has no 'path'"
+    parts = rel.split("/")
+    if rel.startswith("/") or "\\" in rel or (len(rel) > 1 and rel[1] == ":"):
+        return f"path {rel!r} is absolute; entries name files inside OUT/{folder} (refusing to read outside OUT)"
+    if len(parts) != 2 or parts[0] != folder or parts[1] in ("", ".", "..") or not parts[1].endswith(".parquet"):
+        return f"path {rel!r} is not a file in OUT/{folder} (refusing to read outside it)"
+    return None
+
+
+def manifest_problems(manifest: Mapping[str, Any], out: str | Path = "OUT") -> list[str]:
+    """Why ``manifest`` (a parsed ``manifest.json``) contradicts itself, opening no file; empty for
+    a manifest that :func:`labelgen.manifests.manifest.build_manifest` wrote.
+
+    Checked: ``shards`` and ``verdicts`` are lists of well-formed entries (a path ``shards/<name>``
+    / ``verdicts/<name>`` at the scene's file name, never absolute or with ``..``; integer rows and
+    bytes; a sha256); no scene and no path listed twice; every shard has a verdict entry with as
+    many rows and every verdict entry a shard; no failed scene also listed as built; ``totals``
+    equal the sums over the entries (scenes, images, accepted, rejected, errors, failed scenes);
+    ``patterns`` and ``rules`` equal the sums of the verdict entries' (bounded by ``rejected`` for
+    entries without counts); the top-level label and verdict hashes are those of some entry.
+    Each problem is one phrase ending with the fix; the first comes first.
+    """
+    rewrite = f"rewrite it from the scene records with `labelgen manifest {out}`"
+    problems: list[str] = []
+    shards = manifest.get("shards")
+    if not isinstance(shards, list):
+        return [f"has no 'shards' list; {rewrite}"]
+    verdicts = manifest.get("verdicts")
+    if not isinstance(verdicts, list):
+        problems.append(f"has no 'verdicts' list; {rewrite}")
+        verdicts = []
+
+    def entry_problems(i: int, entry: Any, folder: str) -> str | None:
+        what = f"{folder}[{i}]"
+        if not isinstance(entry, dict):
+            return f"{what} is not an object ({entry!r})"
+        why = _entry_path_problem(entry.get("path"), folder)
+        if why:
+            return f"{what} {why}"
+        if folder == "shards":
+            scenes = entry.get("scenes")
+            ok = isinstance(scenes, list) and len(scenes) == 1 and isinstance(scenes[0], str)
+            scene = scenes[0] if ok else None
+        else:
+            scene = entry.get("scene") if isinstance(entry.get("scene"), str) else None
+        if scene is None:
+            return f"{what} ({entry['path']}) names no scene"
+        expected = f"{folder}/{shard_name(scene)}.parquet"
+        if entry["path"] != expected:
+            return f"{what}: scene {scene!r} is listed at {entry['path']}, its file is {expected}"
+        for key in ("rows", "bytes"):
+            if not _count(entry.get(key)):
+                return f"{what} ({entry['path']}): {key} {entry.get(key)!r} is not a count"
+        if not isinstance(entry.get("sha256"), str) or not entry["sha256"]:
+            return f"{what} ({entry['path']}) has no sha256"
+        return None
+
+    by_scene: dict[str, dict[str, Any]] = {}
+    for i, entry in enumerate(shards):
+        why = entry_problems(i, entry, "shards")
+        if why:
+            problems.append(f"{why}; {rewrite}")
+            continue
+        scene = entry["scenes"][0]
+        if scene in by_scene:
+            problems.append(f"scene {scene!r} is listed in two shard entries (a duplicated entry); {rewrite}")
+            continue
+        by_scene[scene] = entry
+    v_by_scene: dict[str, dict[str, Any]] = {}
+    for i, entry in enumerate(verdicts):
+        why = entry_problems(i, entry, "verdicts")
+        if why:
+            problems.append(f"{why}; {rewrite}")
+            continue
+        scene = entry["scene"]
+        if scene in v_by_scene:
+            problems.append(f"scene {scene!r} has two verdict entries (a duplicated entry); {rewrite}")
+            continue
+        v_by_scene[scene] = entry
+    if problems:
+        return problems  # the sums below mean nothing over malformed entries
+    for scene, entry in by_scene.items():
+        ventry = v_by_scene.get(scene)
+        if ventry is None:
+            problems.append(
+                f"no verdict table listed for scene {scene!r} ({entry['path']}); re-judge with "
+                f"`labelgen build --out {out} --refilter` (it rewrites the manifest)"
+            )
+        elif ventry["rows"] != entry["rows"]:
+            problems.append(
+                f"{ventry['path']} is listed with {ventry['rows']} rows for the {entry['rows']} rows of "
+                f"{entry['path']}; {rewrite}"
+            )
+    for scene, ventry in v_by_scene.items():
+        if scene not in by_scene:
+            problems.append(
+                f"{ventry['path']}: a verdict table of scene {scene!r}, which has no shard entry; {rewrite}"
+            )
+    failed = manifest.get("failed_scenes", [])
+    if not isinstance(failed, list) or not all(isinstance(f, dict) and isinstance(f.get("scene"), str) for f in failed):
+        problems.append(f"'failed_scenes' is not a list of {{scene, error}}; {rewrite}")
+        failed = []
+    failed_ids = [f["scene"] for f in failed]
+    for scene in sorted({s for s in failed_ids if failed_ids.count(s) > 1 or s in by_scene}):
+        problems.append(f"scene {scene!r} is listed twice (as failed and built, or failed twice); {rewrite}")
+
+    totals = manifest.get("totals")
+    if not isinstance(totals, dict):
+        return [*problems, f"has no 'totals'; {rewrite}"]
+    for key in _TOTAL_KEYS:
+        if not _count(totals.get(key)):
+            problems.append(f"totals.{key} {totals.get(key)!r} is not a count; {rewrite}")
+    if problems:
+        return problems
+    images = sum(e["rows"] for e in by_scene.values())
+    expected = {"scenes": len(by_scene), "images": images, "failed_scenes": len(failed)}
+    ventries = list(v_by_scene.values())
+    with_counts = all(all(_count(e.get(k)) for k in _COUNT_KEYS) for e in ventries)
+    if with_counts:
+        for key in _COUNT_KEYS:
+            expected[key] = sum(e[key] for e in ventries)
+        for e in ventries:
+            if sum(e[k] for k in _COUNT_KEYS) != e["rows"]:
+                problems.append(
+                    f"{e['path']}: accepted + rejected + errors ({e['accepted']} + {e['rejected']} + {e['errors']}) "
+                    f"is not its {e['rows']} rows; {rewrite}"
+                )
+    for key, value in expected.items():
+        if totals[key] != value:
+            over = "the entries" if key in ("scenes", "images", "failed_scenes") else "the verdict entries"
+            problems.append(f"totals.{key} is {totals[key]} but {over} sum to {value}; {rewrite}")
+    if sum(totals[k] for k in _COUNT_KEYS) != totals["images"]:
+        problems.append(
+            f"totals: accepted + rejected + errors ({totals['accepted']} + {totals['rejected']} + "
+            f"{totals['errors']}) is not images ({totals['images']}); {rewrite}"
+        )
+    for key in ("patterns", "rules"):
+        got = manifest.get(key, {})
+        if not _counter(got):
+            problems.append(f"{key} {got!r} is not a table of counts; {rewrite}")
+            continue
+        got = {k: v for k, v in got.items() if v}
+        if with_counts and all(_counter(e.get(key)) for e in ventries):
+            sums: Counter[str] = Counter()
+            for e in ventries:
+                sums.update(e[key])
+            want = {k: v for k, v in sums.items() if v}
+            if got != want:
+                diff = sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
+                problems.append(
+                    f"{key} differ from the sums over the verdict entries ("
+                    + ", ".join(f"{k}: {got.get(k, 0)} vs {want.get(k, 0)}" for k in diff[:5])
+                    + f"); {rewrite}"
+                )
+        else:
+            over = {k: v for k, v in got.items() if v > totals["rejected"]}
+            if over:
+                problems.append(f"{key} {over} count more images than the {totals['rejected']} rejected; {rewrite}")
+    for key, entries, field in (
+        ("label_sha256", list(by_scene.values()), "label_sha256"),
+        ("verdict_sha256", ventries, "verdict_sha256"),
+    ):
+        hashes = {e.get(field) for e in entries}
+        if entries and manifest.get(key) not in hashes:
+            problems.append(f"{key} {_short(manifest.get(key))} is the hash of none of its entries; {rewrite}")
+    return problems
+
+
+def geometry_finite(row: Mapping[str, Any]) -> bool:
+    """Whether the row's geometry can place points: ``K`` (positive focal lengths), ``distortion``,
+    ``T_ego_cam``, ``T_world_ego`` and ``frame_T_world_ego`` (where set) are all finite numbers of
+    the schema's lengths. Readers give no valid point for a row where this is False."""
+    for name, n in (("K", 9), ("T_ego_cam", 16), ("T_world_ego", 16), ("frame_T_world_ego", 16), ("distortion", 0)):
+        value = row.get(name)
+        if value is None:
+            if name in ("frame_T_world_ego", "distortion"):
+                continue
+            return False
+        try:
+            a = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            return False
+        if (n and a.size != n) or not np.isfinite(a).all():
+            return False
+    K = np.asarray(row["K"], dtype=np.float64)
+    return bool(K[0] > 0 and K[4] > 0)

@@ -13,6 +13,8 @@ images         (T, N, 3, H, W)       uint8    RGB, from the shard's ``image`` co
 points         (T, N, H, W, 3)       float32  label points in the reference ego frame (the ego
                                               frame of the scene's first frame); 0 where invalid
 valid          (T, N, H, W)          bool     pixel has a depth (dense label, or LiDAR fallback)
+                                              and a finite point; all False for an image
+                                              whose K or poses are not finite
 dense          (T, N)                bool     the dense label was accepted; where False, points
                                               and valid come from the sparse LiDAR depth (DVGT)
 ego_poses      (T, 4, 4)             float64  ``T_reference_frame``: frame t's ego pose in the
@@ -33,6 +35,15 @@ re-judged build (``labelgen build --refilter``) gives other clips without a shar
 Frame poses and the reference frame are those of :class:`labelgen.reader.LabelSet` (the keyframe /
 LiDAR ego pose, column ``frame_T_world_ego``, with the documented fallback). Points of camera c in
 frame t go through that camera's own ``T_world_ego`` at its timestamp, not the keyframe pose.
+
+Integrity: ``Clips`` opens the build through :class:`labelgen.reader.LabelSet`, so the same cheap
+checks run by default (manifest consistent with itself and with ``OUT/records``, every file of the
+scenes present with its listed size, footers of a supported schema version); ``verify=True`` adds
+the sha256 of every file and the cross-checks of ``LabelSet(verify=True)``. No sample marks a
+non-finite point valid: an image whose ``K``, distortion, ``T_ego_cam``, ``T_world_ego`` or
+``frame_T_world_ego`` is not finite (:func:`labelgen.reader.geometry_finite`) has ``valid`` all
+False and ``points`` 0, and so has every pixel whose point is not finite (e.g. the scene's reference
+pose is not); ``ego_poses`` and ``intrinsics`` keep the stored values, NaN included.
 
 Clip rules (all documented in docs/schema.md):
 
@@ -67,11 +78,12 @@ import torch
 from torch.utils.data import Dataset
 
 from labelgen.geometry import inv_T, pixel_rays
-from labelgen.reader import LabelSet, ReaderError
+from labelgen.reader import LabelSet, ReaderError, geometry_finite
 
 __all__ = ["Clips", "scale_intrinsics", "resize_depth_nearest", "resize_sparse_depth"]
 
 _RAY_CACHE_ENTRIES = 32
+_GEOMETRY = ("K", "distortion", "T_ego_cam", "T_world_ego", "frame_T_world_ego")
 
 
 def scale_intrinsics(K: np.ndarray, width: int, height: int, new_width: int, new_height: int) -> np.ndarray:
@@ -122,10 +134,12 @@ class _View:
     height: int
     accepted: bool
     timestamp_us: int
+    finite: bool  # the geometry can place points (reader.geometry_finite); False: no valid pixel
 
 
 def _points_in(out: np.ndarray, rays: np.ndarray, depth: np.ndarray, ok: np.ndarray, T_out_cam: np.ndarray) -> None:
-    """Write ``T_out_cam @ (rays * depth)`` into ``out`` (H, W, 3) float32 where ``ok``, 0 elsewhere.
+    """Write ``T_out_cam @ (rays * depth)`` into ``out`` (H, W, 3) float32 where ``ok``, 0 elsewhere;
+    pixels whose point is not finite (or does not fit float32) are cleared from ``ok`` (in place).
 
     ``rays`` is (H * W, 3) float32. ``cv2.transform`` applies the 3x4 affine in one C pass: numpy's
     (N, 3) @ (3, 3) matmul does not use BLAS for such thin shapes and was ~8x slower at 480x270
@@ -135,7 +149,9 @@ def _points_in(out: np.ndarray, rays: np.ndarray, depth: np.ndarray, ok: np.ndar
     moved = cv2.transform(cam.reshape(-1, 1, 3), np.ascontiguousarray(T_out_cam[:3, :4]))
     flat = out.reshape(-1, 3)
     flat[...] = moved.reshape(-1, 3)
-    flat[~ok.reshape(-1)] = 0.0
+    keep = ok.reshape(-1)
+    keep &= np.isfinite(flat).all(axis=1)
+    flat[~keep] = 0.0
 
 
 class Clips(Dataset):
@@ -151,6 +167,9 @@ class Clips(Dataset):
         cameras: explicit camera names (N of them), instead of the first N in shard order.
         scenes: only these scene ids (the other scenes' files are not opened).
         image_root: where the dataset images live, overriding the recorded root.
+        verify: also re-hash every shard and verdict table of the scenes and cross-check their
+            records, hashes, thresholds and counts (``LabelSet(verify=True)``); the cheap checks of
+            :class:`labelgen.reader.LabelSet` run always.
     """
 
     def __init__(
@@ -164,6 +183,7 @@ class Clips(Dataset):
         cameras: Sequence[str] | None = None,
         scenes: Sequence[str] | None = None,
         image_root: str | Path | None = None,
+        verify: bool = False,
     ) -> None:
         if frames < 1 or views < 1 or stride < 1:
             raise ValueError(f"Clips: frames, views and stride must be >= 1, got {frames}, {views}, {stride}")
@@ -171,7 +191,7 @@ class Clips(Dataset):
             raise ValueError(f"Clips: {len(cameras)} cameras given for views={views}")
         if size is not None and (len(size) != 2 or min(size) < 1):
             raise ValueError(f"Clips: size must be (height, width) in pixels, got {size!r}")
-        self.labels = LabelSet(out, image_root=image_root, scenes=scenes)
+        self.labels = LabelSet(out, image_root=image_root, scenes=scenes, verify=verify)
         self.frames, self.views, self.stride = int(frames), int(views), int(stride)
         self.accepted_only = bool(accepted_only)
         self.size = None if size is None else (int(size[0]), int(size[1]))
@@ -234,6 +254,7 @@ class Clips(Dataset):
                             height=int(col["height"][i]),
                             accepted=bool(col["accepted"][i]),
                             timestamp_us=int(col["timestamp_us"][i]),
+                            finite=geometry_finite({name: col[name][i] for name in _GEOMETRY if name in col}),
                         )
                     )
                 if not ok:
@@ -288,6 +309,8 @@ class Clips(Dataset):
                 intrinsics[t, n] = K
                 stamps[t, n] = v.timestamp_us
                 dense[t, n] = v.accepted and row["depth"] is not None
+                if not v.finite:
+                    continue  # non-finite K or pose: no valid point (points 0, valid False)
                 if dense[t, n]:
                     depth = resize_depth_nearest(self.labels.decode_depth(row), H, W)
                 else:

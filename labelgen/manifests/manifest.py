@@ -65,6 +65,13 @@ def build_manifest(out: Path, extra: dict[str, Any] | None = None) -> dict[str, 
                 "bytes": vd["bytes"],
                 "sha256": vd["sha256"],
                 "verdict_sha256": vd.get("verdict_sha256"),
+                # The scene's counts, so that totals, patterns and rules are sums over the entries
+                # (readers check that without opening a file).
+                "accepted": vd["accepted"],
+                "rejected": vd["rejected"],
+                "errors": vd["errors"],
+                "patterns": dict(sorted((vd.get("patterns") or {}).items())),
+                "rules": dict(sorted((vd.get("rules") or {}).items())),
             }
         )
         totals.update(rows=sh["rows"], accepted=vd["accepted"], rejected=vd["rejected"], errors=vd["errors"])
