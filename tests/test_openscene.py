@@ -673,3 +673,56 @@ def test_scene_index_is_cached_on_disk_and_rebuilt_when_a_pickle_changes(tmp_pat
     rewrite_pickle(pkl, infos)
     changed = OpenSceneAdapter(fx.root).scenes()
     assert sum(s.num_frames for s in changed) == sum(s.num_frames for s in first) - 1
+
+
+# A few bytes of pickle that ask an allowed callable for gigabytes (protocol 2 / 4 opcodes written out).
+_HUGE_PICKLES = {
+    "bytearray(2**31-1)": b"\x80\x02c__builtin__\nbytearray\nJ\xff\xff\xff\x7f\x85R.",
+    "bytes(2**31)": b"\x80\x02cbuiltins\nbytes\n\x8a\x05\x00\x00\x00\x80\x00\x85R.",
+    "numpy.ndarray((2**28,), f8)": b"\x80\x02cnumpy\nndarray\nJ\x00\x00\x00\x10\x85X\x02\x00\x00\x00f8\x86R.",
+    "_reconstruct(ndarray, (2**31,), u1)": (
+        b"\x80\x02cnumpy.core.multiarray\n_reconstruct\ncnumpy\nndarray\n\x8a\x05\x00\x00\x00\x80\x00\x85C\x01B\x87R."
+    ),
+    "list(range(2**28))": b"\x80\x02cbuiltins\nlist\ncbuiltins\nrange\nJ\x00\x00\x00\x10\x85R\x85R.",
+    "str(range(2**40))": b"\x80\x02cbuiltins\nstr\ncbuiltins\nrange\n\x8a\x06\x00\x00\x00\x00\x00\x01\x85R\x85R.",
+}
+
+
+@pytest.mark.parametrize("what", list(_HUGE_PICKLES))
+def test_tiny_pickle_cannot_allocate_gigabytes(tmp_path, what):
+    import resource
+
+    from labelgen.adapters.safe_pickle import PickleTooLargeError
+
+    path = tmp_path / "bomb.pkl"
+    path.write_bytes(_HUGE_PICKLES[what])
+    assert path.stat().st_size < 80
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(PickleTooLargeError, match=rf"{path}: refusing to unpickle: .* allowed for a \d+-byte pickle"):
+        safe_load(path)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200_000  # KiB: nothing was allocated
+
+
+def test_copying_one_object_over_and_over_is_bounded_by_the_pickle_size(tmp_path):
+    from labelgen.adapters.safe_pickle import PickleTooLargeError, allocation_limit
+
+    # memo[0] = 1 MiB of bytes (in the file); then bytearray(memo[0]) many times, 5 bytes of pickle each
+    big = b"\x80\x04B" + (1 << 20).to_bytes(4, "little") + bytes(1 << 20) + b"\x94"
+    copies = 100
+    body = b"(" + b"\x8c\x08builtins\x8c\tbytearray\x93h\x00\x85R0" * copies + b"N."
+    data = big + body
+    assert copies * (1 << 20) > allocation_limit(len(data))
+    with pytest.raises(PickleTooLargeError, match="bytearray"):
+        safe_loads(data, "copies.pkl")
+    few = big + b"(" + b"\x8c\x08builtins\x8c\tbytearray\x93h\x00\x85R0" * 3 + b"N."
+    assert safe_loads(few, "few.pkl") is None  # within the budget: loads
+
+
+@pytest.mark.parametrize("protocol", [2, 3, 4, 5])
+def test_large_legitimate_numpy_pickles_still_load(protocol):
+    obj = [{"lidar": np.arange(3_000_000, dtype=np.float64), "names": {"CAM_F0", "CAM_B0"}, "t": np.int64(5)}]
+    data = pickle.dumps(obj, protocol=protocol)
+    assert len(data) > 20 << 20  # above the fixed part of the budget
+    (got,) = safe_loads(data, "big.pkl")
+    np.testing.assert_array_equal(got["lidar"], obj[0]["lidar"])
+    assert got["names"] == {"CAM_F0", "CAM_B0"} and got["t"] == 5
