@@ -47,6 +47,7 @@ class BuildSummary:
     verdict_sha256: str
     elapsed_s: float
     notes: list[str] = field(default_factory=list)
+    skipped_frames: int | None = None  # native frames the adapter's subsampling left out (scenes that know it)
 
     @property
     def failed_scenes(self) -> list[SceneResult]:
@@ -70,6 +71,8 @@ class BuildSummary:
         ]
         if retried:
             parts.append(f"{retried} retried")
+        if self.skipped_frames:
+            parts.append(f"{self.skipped_frames} frames skipped by subsampling")
         if self.failed_scenes:
             parts.append(f"{len(self.failed_scenes)} scenes FAILED")
         return "; ".join(parts) + f" ({self.elapsed_s:.1f} s)"
@@ -217,7 +220,12 @@ def run_build(
                 f"{len(elsewhere)} scene(s) are being labelled by another job with the same configuration and were "
                 "left to it: " + ", ".join(elsewhere[:10])
             )
-        return _run_planned(req, executor, show_progress, executor_options, out, plan, results, notes, t0, label_meta)
+        summary = _run_planned(
+            req, executor, show_progress, executor_options, out, plan, results, notes, t0, label_meta
+        )
+        known = [s.skipped_frames for s in scenes if getattr(s, "skipped_frames", None) is not None]
+        summary.skipped_frames = sum(known) if known else None
+        return summary
     finally:
         release_all(out)
 
