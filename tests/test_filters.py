@@ -453,8 +453,11 @@ def test_thresholds_is_a_leaf_and_config_validates_without_an_import_guard():
     assert "ImportError" not in src and "import" not in src
 
 
-def test_dataset_tables_may_name_registered_datasets():
+def test_dataset_tables_may_name_registered_datasets(monkeypatch):
+    import labelgen.thresholds
     from labelgen.thresholds import known_datasets, normalise_filter_config, register_datasets
+
+    monkeypatch.setattr(labelgen.thresholds, "_registered", set())  # registrations must not leak
 
     with pytest.raises(ConfigError, match="filter.argo_test"):
         normalise_filter_config({"argo_test": {"overlap_min": 90}})
