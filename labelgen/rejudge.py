@@ -18,12 +18,12 @@ import pyarrow.parquet as pq
 
 from labelgen.config import Config, config_from_dict, dump_toml, verdict_hash
 from labelgen.errors import LabelgenError
-from labelgen.filters.rules import thresholds_for
+from labelgen.filters.rules import RULES_VERSION, thresholds_for
 from labelgen.manifests.manifest import build_manifest, write_manifest
 from labelgen.manifests.schema import KEY, METRIC_NAMES
 from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporaries
 from labelgen.manifests.store import file_matches, iter_records, write_record, write_scene_verdicts
-from labelgen.scene_task import RULES_VERSION, judge_columns, verdict_meta
+from labelgen.scene_task import judge_columns, verdict_meta
 
 __all__ = ["rejudge_scene", "refilter_build", "scene_columns", "rules_identity"]
 

@@ -18,7 +18,7 @@ from typing import Any
 
 from labelgen.adapters import Adapter
 from labelgen.config import Config
-from labelgen.filters.rules import RULE_INPUTS, RULES, evaluate
+from labelgen.filters.rules import RULE_INPUTS, RULES, RULES_VERSION, evaluate
 from labelgen.manifests.schema import KEY
 from labelgen.manifests.store import write_failure, write_scene
 from labelgen.types import Scene
@@ -34,9 +34,6 @@ __all__ = [
     "verdict_meta",
     "RULES_VERSION",
 ]
-
-# Bumped when a rule's logic changes (so verdicts judged by older rules are re-judged).
-RULES_VERSION = 1
 
 
 @dataclass

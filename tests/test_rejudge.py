@@ -24,7 +24,7 @@ VERDICT_COLS = [*KEY, *VERDICT_FIELDS]
 def world(tmp_path_factory) -> Path:
     from labelgen.synthetic import generate_world
 
-    return Path(generate_world(tmp_path_factory.mktemp("world"), scenes=3, samples=2, seed=3, inject=True).root)
+    return Path(generate_world(tmp_path_factory.mktemp("world"), scenes=3, samples=3, seed=3, inject=True).root)
 
 
 def _build(root: Path, out: Path, *extra: str, model: str = MODEL):

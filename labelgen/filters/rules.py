@@ -55,6 +55,7 @@ from labelgen.thresholds import (
 )
 
 __all__ = [
+    "RULES_VERSION",
     "Rule",
     "RULES_TABLE",
     "SIGNALS_TABLE",
@@ -129,6 +130,9 @@ class Rule:
             return f"{self.metric} > {k[0]}"
         return f"{self.metric} < {k[0]} or {self.metric} > {k[1]}"
 
+
+# Bumped when a rule's logic changes, so verdicts judged by older rules are re-judged on resume.
+RULES_VERSION = 1
 
 RULES_TABLE: tuple[Rule, ...] = (
     Rule("low_overlap", "overlap", "min", ("overlap_min",), "ab",
