@@ -37,7 +37,8 @@ class Camera:
     ``K``, ``distortion`` and the single pose ``T_world_ego``.
 
     ``error``: why this camera cannot be labelled (a bad calibration or pose record: the message
-    names the file and record). The pipeline turns such a camera into an error row without reading
+    names the file and record; "the row's geometry columns are placeholders (identity)" is
+    appended). The pipeline turns such a camera into an error row without reading
     its image. The geometry of an errored camera is a **placeholder**: ``K`` = identity (3x3),
     ``T_ego_cam`` = ``T_world_ego`` = identity (4x4), ``distortion`` = ``projector`` = ``None``, so no
     NaN/invalid matrix ever reaches a shard. As a safety net, a camera built with non-finite
@@ -64,11 +65,10 @@ class Camera:
         if self.error is None:
             problem = _camera_geometry_problem(self)
             if problem is not None:
-                self.error = (
-                    f"{self.image_path}: camera {self.name}: {problem}; the row's geometry columns are placeholders "
-                    "(identity)"
-                )
+                self.error = f"{self.image_path}: camera {self.name}: {problem}"
         if self.error is not None:
+            if _PLACEHOLDER_NOTE not in self.error:
+                self.error = f"{self.error}; {_PLACEHOLDER_NOTE}"
             self.K = np.eye(3)
             self.T_ego_cam = np.eye(4)
             self.T_world_ego = np.eye(4)
@@ -140,6 +140,9 @@ class Scene:
     num_frames: int | None = None
     num_images: int | None = None
     skipped_frames: int | None = None
+
+
+_PLACEHOLDER_NOTE = "the row's geometry columns are placeholders (identity)"
 
 
 def _camera_geometry_problem(camera: Camera) -> str | None:

@@ -131,9 +131,13 @@ def write_ddad_fixture(
     lowercase_datums: bool = False,
     points: int = 400,
     seed: int = 0,
+    sample_step: int = _SAMPLE_STEP,
 ) -> DdadFixture:
     """Write ``scenes`` (all in the train split; the last one also in val when there are several)
-    of ``samples`` 10 Hz samples each under ``root`` and return what was written."""
+    of ``samples`` 10 Hz samples each under ``root`` and return what was written.
+
+    ``sample_step``: time between samples in DDAD's 1e-7 s units (default 0.1 s = 10 Hz;
+    ``10 * _SAMPLE_STEP`` writes a 1 Hz scene)."""
     root = Path(root)
     rng = np.random.default_rng(seed)
     fx = DdadFixture(root=root, scenes=list(scenes))
@@ -164,7 +168,7 @@ def write_ddad_fixture(
         keys: dict[str, list[str]] = {n: [] for n in names}
         fx.vehicle_poses[scene] = []
         for k in range(samples):
-            stem_l = _STEM0 + 600_000_000 * si + _SAMPLE_STEP * k
+            stem_l = _STEM0 + 600_000_000 * si + sample_step * k
             T_wv = _T(_rot_z(0.4 + 0.02 * k), (400.0 + 1.2 * k, -259.0 + 0.3 * k, 12.5))
             fx.vehicle_poses[scene].append(T_wv)
             # LiDAR: a wall 15 m ahead of the vehicle and the ground, in the LiDAR sensor frame.

@@ -321,9 +321,9 @@ class DdadAdapter(Adapter):
 
     # -- calibration -------------------------------------------------------------------------
 
-    def _calibration(self, scene_dir: Path, key: str) -> dict[str, tuple[dict, np.ndarray | str]]:
-        """lower(name) -> (intrinsics dict, T_vehicle_sensor) of one calibration file (cached);
-        an invalid extrinsic is kept as its error message (the sensor's rows carry it)."""
+    def _calibration(self, scene_dir: Path, key: str) -> dict[str, tuple[dict, np.ndarray | str, Path]]:
+        """lower(name) -> (intrinsics dict, T_vehicle_sensor, calibration file) of one calibration file
+        (cached); an invalid extrinsic is kept as its error message (the sensor's rows carry it)."""
         path = resolve_inside(self.root, self._rel(scene_dir, f"calibration/{key}.json"), "calibration JSON")
         if path not in self._calib_cache:
             cal = _read_json(path, "calibration JSON")
@@ -336,7 +336,7 @@ class DdadAdapter(Adapter):
                     "must have the same length"
                 )
             self._calib_cache[path] = {
-                str(n).lower(): (i or {}, self._extrinsic(e, f"{path}: extrinsics of {n}"))
+                str(n).lower(): (i or {}, self._extrinsic(e, f"{path}: extrinsics of {n}"), path)
                 for n, i, e in zip(names, intr, extr, strict=True)
             }
         return self._calib_cache[path]
@@ -449,7 +449,7 @@ class DdadAdapter(Adapter):
         if lidar is not None:
             pc = lidar["datum"]["point_cloud"]
             lidar_name = str((lidar.get("id") or {}).get("name", ""))
-            T_vehicle_lidar = calib.get(lidar_name.lower(), ({}, np.eye(4)))[1]
+            T_vehicle_lidar = calib.get(lidar_name.lower(), ({}, np.eye(4), None))[1]
             try:
                 if isinstance(T_vehicle_lidar, str):
                     raise DatasetError(T_vehicle_lidar)
@@ -513,15 +513,15 @@ class DdadAdapter(Adapter):
         try:
             if name.lower() not in calib:
                 raise DatasetError(f"{where}: camera {name} has no entry in calibration names {sorted(calib)}")
-            intr, T_vehicle_cam = calib[name.lower()]
+            intr, T_vehicle_cam, calib_path = calib[name.lower()]
             if isinstance(T_vehicle_cam, str):
                 raise DatasetError(T_vehicle_cam)
-            K, dist = self._intrinsics(intr, f"{where}: calibration of {name}")
+            K, dist = self._intrinsics(intr, f"{calib_path}: intrinsics of {name} (used by {where})")
             pose_WC = dgp_pose(img.get("pose"), f"{where}: {name} datum pose")
             read = _file_reader(resolve_inside(self.root, rel, "image"), "image")
             T_ego_cam, T_world_ego = T_vehicle_cam.copy(), pose_WC @ inv_T(T_vehicle_cam)
         except DatasetError as exc:
-            error = f"{exc}; the row's geometry columns are placeholders (identity)"
+            error = f"{exc}"
         return Camera(
             name=name,
             image_path=rel,

@@ -448,7 +448,7 @@ class NuScenesAdapter(Adapter):
             ep = self._get("ego_pose", sd["ego_pose_token"], where)
             T_world_ego = _pose(ep, self.table_dir / "ego_pose.json")
         except DatasetError as exc:
-            error = f"{exc} (camera {channel}, {where}); the row's geometry columns are placeholders (identity)"
+            error = f"{exc} (camera {channel}, {where})"
         return Camera(
             name=channel,
             image_path=sd["filename"],

@@ -580,7 +580,7 @@ class OpenSceneAdapter(Adapter):
             if dist is not None and not np.any(dist):
                 dist = None
         except DatasetError as exc:
-            error = error or f"{exc}; the row's geometry columns are placeholders (identity)"
+            error = error or f"{exc}"
         if path is not None:
             size = image_size(path)
             if size is None:

@@ -654,7 +654,7 @@ class WaymoAdapter(Adapter):
                 )
             except DatasetError as exc:
                 entry.update(K=np.eye(3), distortion=None, T_ego_cam=np.eye(4), T_vehicle_waymocam=np.eye(4))
-                entry["error"] = f"{exc}; the row's geometry columns are placeholders (identity)"
+                entry["error"] = f"{exc}"
             out[cam] = entry
         return out
 
@@ -689,7 +689,7 @@ class WaymoAdapter(Adapter):
         try:
             T_world_ego = check.rigid(row["T_world_ego"], f"{img_path}: camera {name} at frame {ts}", "pose.transform")
         except DatasetError as exc:
-            error = error or f"{exc}; the row's geometry columns are placeholders (identity)"
+            error = error or f"{exc}"
         compensate = (
             error is None and self.rolling_shutter and calib["rolling_shutter_direction"] in _ROLLING_DIRECTIONS
         )
