@@ -64,6 +64,7 @@ import os
 import stat
 from collections import Counter, OrderedDict
 from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -416,7 +417,10 @@ class LabelSet:
             sizes.append(n)
             acc += n
         if acc != md.num_rows or acc != entry["rows"]:
-            raise IntegrityError(f"{path}: {md.num_rows} rows but the manifest records {entry['rows']}; {rebuild}")
+            raise IntegrityError(
+                f"{path}: {md.num_rows} rows but the manifest records {entry['rows']}; the manifest does not describe "
+                f"this file: rewrite it with `labelgen manifest {self.out}` (if the shard itself changed, {rebuild})"
+            )
         ventry = verdicts[scene]
         vpath = self.out / ventry["path"]
         self._check_file(vpath, ventry, "verdict table", verify)
@@ -490,7 +494,8 @@ class LabelSet:
                 if key in listed and recorded.get(key) != value:
                     raise ManifestError(
                         f"{self.out / MANIFEST_NAME}: {what} entry of scene {shard.scene!r} has {key} "
-                        f"{_short(value)}, its record {rpath.name} {_short(recorded.get(key))}; {rewrite}"
+                        f"{_short(value)}, its record ({RECORDS_DIR}/{rpath.name}) says {_short(recorded.get(key))}; "
+                        f"{rewrite}"
                     )
         label_sha = shard.meta.get("label_sha256")
         if label_sha != entry.get("label_sha256"):
@@ -511,15 +516,18 @@ class LabelSet:
                 f"{shard.verdict_path}: judged labels of label_sha256 {_short(vmeta.get('label_sha256'))}, its shard "
                 f"has {_short(label_sha)} (stale verdicts); {fix}"
             )
-        if vmeta.get("verdict_sha256") == self.manifest.get("verdict_sha256") and vmeta.get(
-            "thresholds"
-        ) != self.manifest.get("thresholds"):
+        listed, judged = self.manifest.get("thresholds"), vmeta.get("thresholds")
+        if vmeta.get("verdict_sha256") == self.manifest.get("verdict_sha256") and judged != listed:
             raise ManifestError(
-                f"{self.out / MANIFEST_NAME}: thresholds {self.manifest.get('thresholds')} differ from those "
-                f"{shard.verdict_path.name} was judged with ({vmeta.get('thresholds')}) under the same verdict_sha256; "
+                f"{self.out / MANIFEST_NAME}: thresholds {_threshold_diff(listed, judged)} differ from those "
+                f"verdicts/{shard.verdict_path.name} was judged with under the same verdict_sha256; "
                 f"{rewrite}"
             )
-        errors = self._file(sid).read(columns=["error"]).column("error").is_valid().to_pylist()
+        errors: list[bool] = []
+        with self._reading(shard.path):
+            # Every page of every column is decompressed and decoded (blobs are not PNG-decoded).
+            for batch in self._file(sid).iter_batches(batch_size=256):
+                errors.extend(batch.column(batch.schema.get_field_index("error")).is_valid().to_pylist())
         rows = ({k: verdicts.columns[k][i] for k in VERDICT_FIELDS} for i in range(len(errors)))
         counts = verdict_summary(rows, errors)
         for key, value in counts.items():
@@ -528,6 +536,17 @@ class LabelSet:
                     f"{self.out / MANIFEST_NAME}: verdict entry of scene {shard.scene!r} says {key} "
                     f"{ventry[key]}, {shard.verdict_path.name} holds {value}; {redo}"
                 )
+
+    @contextmanager
+    def _reading(self, path: Path) -> Iterator[None]:
+        """Turn a failure to read a listed file's pages into one line naming the file and the fix."""
+        try:
+            yield
+        except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:
+            raise IntegrityError(
+                f"{path}: data pages do not read ({_one_line(exc)}); the file is "
+                f"corrupt: `labelgen verify {self.out}` lists every such file; delete it and re-run `labelgen build`"
+            ) from None
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -568,7 +587,8 @@ class LabelSet:
         missing = [c for c in (*KEY, *VERDICT_FIELDS) if c not in vf.schema_arrow.names]
         if missing:
             raise ReaderError(f"{vpath}: missing columns {missing}; not a labelgen verdict table; {fix}")
-        vt = vf.read(columns=[*KEY, *VERDICT_FIELDS])
+        with self._reading(vpath):
+            vt = vf.read(columns=[*KEY, *VERDICT_FIELDS])
         self.stats.verdict_tables_read += 1
         vmd = vf.metadata
         vnames = vf.schema_arrow.names
@@ -576,7 +596,8 @@ class LabelSet:
             self.stats.parquet_bytes += _chunk_bytes(vmd, vnames, g, [*KEY, *VERDICT_FIELDS])
         if keys is None:
             pf = self._file(sid)
-            keys = pf.read(columns=list(KEY))
+            with self._reading(shard.path):
+                keys = pf.read(columns=list(KEY))
             for g in range(pf.metadata.num_row_groups):
                 self.stats.parquet_bytes += _chunk_bytes(pf.metadata, shard.names, g, KEY)
         columns = {k: vt.column(k).to_pylist() for k in VERDICT_FIELDS}
@@ -695,7 +716,8 @@ class LabelSet:
             groups = [g for g in groups if verdict_mask[_group_slice(shard, g)].any()]
         self.stats.row_groups_pruned += md.num_row_groups - len(groups)
         for g in groups:
-            table = pf.read_row_group(g, columns=shard.meta_columns)
+            with self._reading(shard.path):
+                table = pf.read_row_group(g, columns=shard.meta_columns)
             self.stats.row_groups_read += 1
             self.stats.parquet_bytes += _chunk_bytes(md, shard.names, g, shard.meta_columns)
             mask = _row_mask(table, label_preds)
@@ -707,7 +729,8 @@ class LabelSet:
                 continue
             if verdicts is None:
                 verdicts = self._scene_verdicts(sid)
-            columns = {name: table.column(name).to_pylist() for name in table.column_names}
+            with self._reading(shard.path):
+                columns = {name: table.column(name).to_pylist() for name in table.column_names}
             off = shard.group_offsets[g]
             for name in VERDICT_FIELDS:
                 columns[name] = verdicts.columns[name][off : off + table.num_rows]
@@ -720,7 +743,8 @@ class LabelSet:
         if arr is None:
             shard = self._shards[sid]
             pf = self._file(sid)
-            arr = pf.read_row_group(group, columns=[column]).column(column).combine_chunks()
+            with self._reading(shard.path):
+                arr = pf.read_row_group(group, columns=[column]).column(column).combine_chunks()
             self.stats.blob_chunks_read += 1
             self.stats.parquet_bytes += _chunk_bytes(pf.metadata, shard.names, group, [column])
             self._blob_cache[key] = arr
@@ -813,7 +837,8 @@ class LabelSet:
             sid = self._shard_of(scene)
             shard = self._shards[sid]
             pf = self._file(sid)
-            table = pf.read(columns=shard.meta_columns)
+            with self._reading(shard.path):
+                table = pf.read(columns=shard.meta_columns)
             md = pf.metadata
             for g in range(md.num_row_groups):
                 self.stats.parquet_bytes += _chunk_bytes(md, shard.names, g, shard.meta_columns)
@@ -998,6 +1023,20 @@ def _count(value: Any) -> bool:
 
 def _counter(value: Any) -> bool:
     return isinstance(value, dict) and all(isinstance(k, str) and _count(v) for k, v in value.items())
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception as one printable line (pyarrow's messages span several)."""
+    text = "".join(c if c.isprintable() else " " for c in str(exc))
+    return f"{type(exc).__name__}: {' '.join(text.split())}"
+
+
+def _threshold_diff(listed: Any, judged: Any) -> str:
+    """``key listed (judged: x), ...`` for the thresholds that differ (or both tables, if not dicts)."""
+    if not isinstance(listed, dict) or not isinstance(judged, dict):
+        return f"{listed!r} (judged: {judged!r})"
+    keys = sorted(k for k in set(listed) | set(judged) if listed.get(k) != judged.get(k))
+    return ", ".join(f"{k} {listed.get(k)!r} (judged: {judged.get(k)!r})" for k in keys)
 
 
 def _short(value: Any) -> str:

@@ -272,3 +272,115 @@ def test_manifest_paths_outside_the_build_folders_are_refused(copy):
     problems = verify_build(copy).problems
     assert any(p.path == "../../etc/passwd" and "refusing" in p.message for p in problems)
     assert any(p.path.startswith("shards/") and "OUT/verdicts; refusing" in p.message for p in problems)
+
+
+# --- everything the manifest claims, against the files --------------------------------------------
+
+
+def _edit_manifest(out: Path, edit) -> None:
+    manifest = _manifest(out)
+    edit(manifest)
+    (out / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_an_edited_pattern_count_is_a_problem(copy):
+    _edit_manifest(copy, lambda m: m["patterns"].update(a=m["patterns"].get("a", 0) + 1))
+    msgs = [str(p) for p in verify_build(copy).problems]
+    assert len(msgs) == 1 and msgs[0].startswith("manifest.json: patterns"), msgs
+    assert "differ from the sums over the verdict tables" in msgs[0]
+
+
+def test_edited_thresholds_are_a_problem_naming_the_threshold(copy):
+    key = sorted(_manifest(copy)["thresholds"])[0]
+    _edit_manifest(copy, lambda m: m["thresholds"].update({key: m["thresholds"][key] + 1}))
+    msgs = [str(p) for p in verify_build(copy).problems]
+    assert len(msgs) == 1, msgs
+    assert msgs[0].startswith(f"manifest.json: thresholds {key} ") and "(judged: " in msgs[0]
+    assert f"verdicts/{_verdicts(copy).name}" in msgs[0] and "`labelgen manifest" in msgs[0]
+
+
+def test_thresholds_of_a_verdict_table_must_equal_its_record(copy):
+    rec = store.read_record(copy, _scene(copy))
+    rec["verdicts"]["thresholds"] = {**rec["verdicts"]["thresholds"], "abs_rel_max": 9.0}
+    store.write_record(copy, rec)
+    msgs = [str(p) for p in verify_build(copy).problems]
+    assert any(m.startswith(f"verdicts/{_verdicts(copy).name}: judged with thresholds") for m in msgs), msgs
+
+
+@pytest.mark.parametrize("version", [99, "2", None])
+def test_an_edited_schema_version_is_one_problem(copy, version):
+    _edit_manifest(copy, lambda m: m.update(schema_version=version))
+    report = verify_build(copy)
+    assert [p.path for p in report.problems] == ["manifest.json"], report.lines()
+    assert f"schema version {version!r}" in report.problems[0].message
+    assert _run(copy).exit_code == 1
+
+
+@pytest.mark.parametrize("key", ["label_sha256", "verdict_sha256"])
+def test_an_edited_label_or_verdict_hash_is_a_problem(copy, key):
+    _edit_manifest(copy, lambda m: m.update({key: "0" * 64}))
+    msgs = [str(p) for p in verify_build(copy).problems]
+    assert any(m.startswith(f"manifest.json: {key} 000000000000... is the") for m in msgs), msgs
+
+
+def test_edited_verdict_entry_counts_are_a_problem(copy):
+    def edit(m):
+        m["verdicts"][0]["accepted"] -= 1
+        m["verdicts"][0]["rejected"] += 1
+
+    _edit_manifest(copy, edit)
+    msgs = [str(p) for p in verify_build(copy).problems]
+    assert any("manifest accepted" in m and "differs from its record's" in m for m in msgs), msgs
+
+
+def test_a_corrupt_data_page_under_an_intact_footer_is_named_not_a_traceback(copy):
+    """The page header of a column chunk is garbage; sizes and sha256 are re-recorded so only
+    reading the pages can tell. verify names the file; the reader refuses it in one line."""
+    from labelgen.reader import IntegrityError, LabelSet
+
+    shard = _shard(copy)
+    md = pq.ParquetFile(shard).metadata
+    chunk = md.row_group(0).column(md.schema.to_arrow_schema().get_field_index("abs_rel"))
+    data = bytearray(shard.read_bytes())
+    data[chunk.data_page_offset : chunk.data_page_offset + 6] = b"\xff" * 6
+    shard.write_bytes(bytes(data))
+    assert pq.ParquetFile(shard).metadata.num_rows > 0  # the footer still reads
+    rec = store.read_record(copy, _scene(copy))
+    st = shard.stat()
+    rec["shard"] = {**rec["shard"], "sha256": file_sha256(shard), "mtime_ns": st.st_mtime_ns}
+    store.write_record(copy, rec)
+    write_manifest(copy, build_manifest(copy))
+    report = verify_build(copy)
+    assert [p.path for p in report.problems] == [f"shards/{shard.name}"], report.lines()
+    assert report.problems[0].message.startswith("data pages do not read (OSError: ")
+    assert "\n" not in report.problems[0].message
+    result = _run(copy)
+    assert result.exit_code == 1 and shard.name in result.output and "Traceback" not in result.output
+    labels = LabelSet(copy)  # the footer is intact: the cheap open passes...
+    with pytest.raises(IntegrityError, match=rf"{shard}: data pages do not read") as exc:
+        list(labels.rows())  # ... reading the pages does not
+    assert "\n" not in str(exc.value)
+    with pytest.raises(IntegrityError, match="data pages do not read"):
+        LabelSet(copy, verify=True)  # verify=True reads every page
+
+
+def test_a_foreign_parquet_file_in_shards_is_a_problem(copy):
+    pq.write_table(pa.table({"x": [1.0]}), copy / "shards" / "foreign.parquet")
+    report = verify_build(copy)
+    assert [p.path for p in report.problems] == ["shards/foreign.parquet"]
+    assert "unknown shard" in report.problems[0].message and "foreign Parquet file" in report.problems[0].message
+
+
+def test_rows_with_non_finite_geometry_are_a_problem(copy):
+    shard = _shard(copy)
+    pf = pq.ParquetFile(shard)
+    table = pf.read()
+    poses = table.column("T_world_ego").to_pylist()
+    poses[2] = [float("nan")] * 16
+    col = table.schema.get_field_index("T_world_ego")
+    table = table.set_column(col, "T_world_ego", pa.array(poses, table.schema.field(col).type))
+    _rewrite(copy, shard, table.replace_schema_metadata(pf.schema_arrow.metadata))
+    report = verify_build(copy)
+    assert len(report.problems) == 1, report.lines()
+    assert "1 rows have non-finite or impossible geometry" in report.problems[0].message
+    assert "row 2 " in report.problems[0].message

@@ -55,9 +55,11 @@ Example:
 def verify(out: str, quiet: bool) -> None:
     """Check every shard and verdict table against the manifest and the scene records.
 
-    Re-hashes every file (size, sha256), checks rows, schema, depth blobs, verdict keys against
-    the shard's, stale verdicts and the manifest's totals. Exits 1 naming each problem; unknown
-    files in OUT/shards or OUT/verdicts are problems too.
+    Re-hashes every file (size, sha256), reads every data page, checks rows, schema, depth blobs,
+    geometry, verdict keys against the shard's, stale verdicts, and everything the manifest claims
+    (totals, pattern and rule counts, thresholds, label and verdict hashes, schema version,
+    duplicate scenes) against the files and records. Exits 1 naming each problem; unknown files in
+    OUT/shards or OUT/verdicts (e.g. a foreign Parquet file) are problems too.
     """
     from labelgen.audit.verify import verify_build
 

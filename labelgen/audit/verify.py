@@ -7,7 +7,8 @@ A build (schema version 2) is a label shard ``OUT/shards/<name>.parquet``, a ver
 ``OUT/manifest.json`` written from the records. Checks:
 
 * the manifest is JSON of this schema version (an older folder is one problem naming
-  ``labelgen upgrade OUT``);
+  ``labelgen upgrade OUT``), its ``label_sha256`` is its shards' label hash and its ``thresholds``
+  are those its verdict tables were judged with (their metadata) under its ``verdict_sha256``;
 * every shard and verdict table the manifest names lies in ``OUT/shards`` / ``OUT/verdicts`` at the
   scene's file name, exists with the listed size and sha256 (every file is re-hashed: one flipped
   byte anywhere is found), and its manifest entry equals its scene's record (path, size, sha256,
@@ -15,10 +16,13 @@ A build (schema version 2) is a label shard ``OUT/shards/<name>.parquet``, a ver
 * each file opens as Parquet, carries labelgen metadata of this schema version, the right kind and
   scene, the recorded row count, and exactly the Arrow schema of :func:`shard_schema` /
   :func:`verdict_schema`;
-* every ``depth`` and ``lidar_depth`` blob decodes as PNG-16 at the row's width x height, and every
-  embedded ``image`` decodes;
+* every data page of every column reads (a corrupt page under an intact footer is a problem
+  naming the file, never a traceback); every ``depth`` and ``lidar_depth`` blob decodes as PNG-16
+  at the row's width x height, every embedded ``image`` decodes, and every row's geometry is
+  finite (``labelgen.reader.geometry_finite``: readers give a row without it no points);
 * a verdict table holds exactly the keys ``(scene, frame_index, camera)`` of its shard, once each;
-  its counts equal its record's; it was judged for the shard's label hash and with the manifest's
+  its counts (accepted, rejected, errors, per pattern and rule) and thresholds equal its record's,
+  and its manifest entry equals the record; it was judged for the shard's label hash and with the manifest's
   verdict hash (otherwise: "stale verdicts");
 * no scene is in two shards or two verdict tables, every shard has a verdict table;
 * the manifest's ``totals``, ``patterns`` and ``rules`` equal the sums over the verdict tables, and
@@ -50,6 +54,7 @@ from labelgen.manifests.manifest import MANIFEST_NAME
 from labelgen.manifests.schema import KEY, VERDICT_FIELDS, shard_schema, verdict_schema
 from labelgen.manifests.shards import META_KEY, file_sha256, shard_name
 from labelgen.manifests.store import RECORDS_DIR, FolderSchemaError, check_schema, verdict_summary
+from labelgen.reader import geometry_finite
 
 __all__ = ["verify_build", "VerifyReport", "Problem"]
 
@@ -57,6 +62,7 @@ _DEPTH_BLOBS = ("depth", "lidar_depth")
 # At most this many bad blobs (or keys) are listed per file and column; the rest are counted.
 _MAX_LISTED = 5
 _COUNTS = ("accepted", "rejected", "errors")
+_GEOMETRY = ("K", "distortion", "T_ego_cam", "T_world_ego", "frame_T_world_ego")
 
 
 @dataclass
@@ -111,6 +117,8 @@ class _Scene:
     keys: list[tuple[Any, ...]] | None = None  # the shard's keys, in file order (None: unreadable)
     errors: list[bool] | None = None
     counts: dict[str, Any] | None = None  # from the verdict table (None: not computed)
+    verdict_sha256: str | None = None  # from the verdict table's metadata
+    thresholds: Any = None  # from the verdict table's metadata
 
 
 def verify_build(out: Path | str, progress: bool = False) -> VerifyReport:
@@ -169,6 +177,7 @@ def verify_build(out: Path | str, progress: bool = False) -> VerifyReport:
             report.problem(info.shard_rel, f"scene {scene!r} has no verdict table in the manifest; {fix}")
 
     _verify_totals(manifest, scenes, report)
+    _verify_hashes(out, manifest, scenes, report)
     _verify_records(out, manifest, scenes, report)
     for folder in ("shards", "verdicts"):
         _unknown_files(out, folder, named, scenes, report)
@@ -210,6 +219,11 @@ def _check_entry(out: Path, entry: Any, folder: str, named: set[Path], report: V
     rel = str(entry.get("path", "")) if isinstance(entry, dict) else ""
     if not rel:
         report.problem(MANIFEST_NAME, f"{folder} entry without a path: {entry!r}")
+        return None
+    if Path(rel).is_absolute() or ".." in Path(rel).parts:
+        report.problem(
+            rel, f"manifest path is absolute or has '..' (entries name files in OUT/{folder}); refusing to read it"
+        )
         return None
     path = (out / rel).resolve()
     if path.parent != (out / folder).resolve():
@@ -290,7 +304,7 @@ def _open(out: Path, rel: str, kind: str, scene: str, report: VerifyReport) -> p
     try:
         pf = pq.ParquetFile(path)
     except Exception as exc:  # noqa: BLE001 - any reader failure is a verification finding
-        report.problem(rel, f"does not open as Parquet ({type(exc).__name__}: {exc})")
+        report.problem(rel, f"does not open as Parquet ({_why(exc)})")
         return None
     meta = _meta(pf)
     if meta is None:
@@ -371,12 +385,11 @@ def _verify_shard(out: Path, info: _Scene, entry: dict[str, Any], report: Verify
     names = pf.schema_arrow.names
     if not all(k in names for k in (*KEY, "error")):
         return
-    blobs = [c for c in (*_DEPTH_BLOBS, "image") if c in names]
-    columns = [*blobs, *(c for c in ("width", "height", *KEY, "error") if c in names)]
     try:
-        keys, errors = _verify_blobs(rel, pf.iter_batches(columns=columns, batch_size=64), report)
+        # Every column is read (every data page decompressed and decoded), not only the blobs.
+        keys, errors = _verify_blobs(rel, pf.iter_batches(batch_size=64), report)
     except Exception as exc:  # noqa: BLE001 - a page that fails to decompress or parse is a finding
-        report.problem(rel, f"data pages do not read ({type(exc).__name__}: {exc})")
+        report.problem(rel, f"data pages do not read ({_why(exc)}); rebuild the scene")
         return
     others = sorted({k[0] for k in keys if k[0] != info.scene})
     if others:
@@ -390,16 +403,23 @@ def _verify_shard(out: Path, info: _Scene, entry: dict[str, Any], report: Verify
 def _verify_blobs(
     rel: str, batches: Iterable[pa.RecordBatch], report: VerifyReport
 ) -> tuple[list[tuple[Any, ...]], list[bool]]:
-    """Decode every blob; returns the keys and error flags of the shard's rows, in file order."""
+    """Decode every blob and check every row's geometry; returns the keys and error flags of the
+    shard's rows, in file order."""
     bad = dict.fromkeys((*_DEPTH_BLOBS, "image"), 0)
     keys: list[tuple[Any, ...]] = []
     errors: list[bool] = []
+    non_finite: list[str] = []
     row0 = 0
     for batch in batches:
-        cols = {name: batch.column(name).to_pylist() for name in batch.schema.names}
+        wanted = (*_DEPTH_BLOBS, "image", "width", "height", *KEY, "error", *_GEOMETRY)
+        cols = {name: batch.column(name).to_pylist() for name in batch.schema.names if name in wanted}
         n = batch.num_rows
         keys.extend(zip(*(cols[k] for k in KEY)))
         errors.extend(e is not None for e in cols["error"])
+        geometry = [name for name in _GEOMETRY if name in cols]
+        for k in range(n):
+            if not geometry_finite({name: cols[name][k] for name in geometry}):
+                non_finite.append(_where(cols, k, row0))
         for name in (*_DEPTH_BLOBS, "image"):
             if name not in cols:
                 continue
@@ -435,6 +455,12 @@ def _verify_blobs(
     for name, count in bad.items():
         if count > _MAX_LISTED:
             report.problem(rel, f"{count - _MAX_LISTED} more bad {name} blobs")
+    if non_finite:
+        report.problem(
+            rel,
+            f"{len(non_finite)} rows have non-finite or impossible geometry (K, distortion, T_ego_cam, T_world_ego "
+            f"or frame_T_world_ego), e.g. {', '.join(non_finite[:3])}: readers give them no points; rebuild the scene",
+        )
     return keys, errors
 
 
@@ -448,7 +474,8 @@ def _verify_verdicts(
     rec = info.record
     recorded = (rec or {}).get("verdicts") or {}
     if rec is not None:
-        _compare_record(rel, entry, recorded, ("path", "rows", "bytes", "sha256", "verdict_sha256"), report)
+        keys = ("path", "rows", "bytes", "sha256", "verdict_sha256", *_COUNTS, "patterns", "rules")
+        _compare_record(rel, entry, recorded, keys, report)
     if not _check_file(out, rel, entry, report):
         return
     pf = _open(out, rel, "verdicts", info.scene, report)
@@ -456,6 +483,12 @@ def _verify_verdicts(
         return
     meta = _meta(pf) or {}
     vsha = meta.get("verdict_sha256")
+    info.verdict_sha256, info.thresholds = vsha, meta.get("thresholds")
+    if rec is not None and "thresholds" in recorded and recorded["thresholds"] != info.thresholds:
+        report.problem(
+            rel,
+            f"judged with thresholds {info.thresholds}, its record says {recorded['thresholds']} (stale record: {fix})",
+        )
     if manifest_vsha is not None and vsha != manifest_vsha:
         report.problem(
             rel,
@@ -482,7 +515,7 @@ def _verify_verdicts(
     try:
         table = pf.read(columns=[*KEY, *VERDICT_FIELDS])
     except Exception as exc:  # noqa: BLE001
-        report.problem(rel, f"data pages do not read ({type(exc).__name__}: {exc})")
+        report.problem(rel, f"data pages do not read ({_why(exc)}); {fix}")
         return
     vrows = table.to_pylist()
     vkeys = [tuple(r[k] for k in KEY) for r in vrows]
@@ -558,6 +591,46 @@ def _verify_totals(manifest: dict[str, Any], scenes: dict[str, _Scene], report: 
         want = dict(sorted((k, v) for k, v in counter.items() if v))
         if isinstance(got, dict) and {k: v for k, v in got.items() if v} != want:
             report.problem(MANIFEST_NAME, f"{key} {got} differ from the sums over the verdict tables {want}")
+
+
+def _verify_hashes(out: Path, manifest: dict[str, Any], scenes: dict[str, _Scene], report: VerifyReport) -> None:
+    """The manifest's label hash is that of its shards, and its thresholds those the verdict tables
+    judged with under its verdict hash (the per-table verdict hashes are checked above)."""
+    rewrite = f"rewrite the manifest from the records with `labelgen manifest {out}`"
+    label_hashes = {info.label_sha256 for info in scenes.values() if info.label_sha256 is not None}
+    if label_hashes and manifest.get("label_sha256") not in label_hashes:
+        report.problem(
+            MANIFEST_NAME,
+            f"label_sha256 {_short(manifest.get('label_sha256'))} is the label hash of none of its shards "
+            f"({', '.join(sorted(_short(h) for h in label_hashes))}); {rewrite}",
+        )
+    judged = [i for i in scenes.values() if i.verdict_sha256 is not None]
+    if judged and manifest.get("verdict_sha256") not in {i.verdict_sha256 for i in judged}:
+        report.problem(
+            MANIFEST_NAME,
+            f"verdict_sha256 {_short(manifest.get('verdict_sha256'))} is the verdict hash of none of its verdict "
+            f"tables (an edited manifest, or every table is stale); {rewrite}",
+        )
+    same = [i for i in judged if i.verdict_sha256 == manifest.get("verdict_sha256")]
+    listed = manifest.get("thresholds")
+    differ = [i for i in same if i.thresholds != listed]
+    if differ:
+        first = differ[0]
+        if isinstance(listed, dict) and isinstance(first.thresholds, dict):
+            keys = sorted(k for k in set(listed) | set(first.thresholds) if listed.get(k) != first.thresholds.get(k))
+            what = ", ".join(f"{k} {listed.get(k)!r} (judged: {first.thresholds.get(k)!r})" for k in keys)
+        else:
+            what = f"{listed!r} (judged: {first.thresholds!r})"
+        report.problem(
+            MANIFEST_NAME,
+            f"thresholds {what} differ from those {len(differ)} verdict table(s) were judged with under its "
+            f"verdict_sha256 (their metadata), e.g. verdicts/{shard_name(first.scene)}.parquet; {rewrite}",
+        )
+    elif judged and not same and manifest.get("thresholds") not in [i.thresholds for i in judged]:
+        report.problem(
+            MANIFEST_NAME,
+            f"thresholds {manifest.get('thresholds')} are those of no verdict table; {rewrite}",
+        )
 
 
 def _verify_records(out: Path, manifest: dict[str, Any], scenes: dict[str, _Scene], report: VerifyReport) -> None:
@@ -636,6 +709,12 @@ def _strip_path(message: str, path: Path) -> str:
     """``check_schema``'s message without its leading ``<path>: `` (a Problem names the file)."""
     prefix = f"{path}: "
     return message[len(prefix) :] if message.startswith(prefix) else message
+
+
+def _why(exc: BaseException) -> str:
+    """An exception as one line (pyarrow's messages span several)."""
+    text = "".join(c if c.isprintable() else " " for c in str(exc))
+    return f"{type(exc).__name__}: {' '.join(text.split())}"
 
 
 def _short(value: Any) -> str:
