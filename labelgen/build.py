@@ -28,7 +28,7 @@ from labelgen.config import dump_toml, label_config, label_hash, verdict_hash
 from labelgen.errors import LabelgenError
 from labelgen.filters.rules import thresholds_for
 from labelgen.manifests.claims import claim, live_claim, release_all
-from labelgen.manifests.manifest import build_manifest, write_manifest
+from labelgen.manifests.manifest import build_manifest, stale_audit_note, write_manifest
 from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporaries, file_sha256
 from labelgen.manifests.store import file_matches, iter_records, read_record, write_failure, write_record
 from labelgen.rejudge import rejudge_scene, rules_identity
@@ -325,6 +325,9 @@ def _run_planned(
     manifest = build_manifest(out, extra={"retried_scenes": retried} if retried else None)
     manifest["labelgen_version"] = __version__
     write_manifest(out, manifest)
+    note = stale_audit_note(out, manifest)
+    if note:
+        notes.append(note)
     order = {sid: i for i, sid in enumerate(plan.order)}
     results.sort(key=lambda r: order.get(r.scene, len(order)))
     return BuildSummary(

@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 from labelgen.config import Config, config_from_dict, dump_toml, verdict_hash
 from labelgen.errors import LabelgenError
 from labelgen.filters.rules import RULES_VERSION, thresholds_for
-from labelgen.manifests.manifest import build_manifest, write_manifest
+from labelgen.manifests.manifest import build_manifest, stale_audit_note, write_manifest
 from labelgen.manifests.schema import KEY, METRIC_NAMES
 from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporaries
 from labelgen.manifests.store import file_matches, iter_records, write_record, write_scene_verdicts
@@ -94,6 +94,9 @@ def refilter_build(out: Path, cfg: Config, show_progress: bool = False) -> str:
         f"re-judged {rejudged} of {len(records)} scenes from stored metrics, model not run: {t['accepted']} accepted, "
         f"{t['rejected']} rejected, {t['errors']} errors ({changed} scenes changed); manifest: {path}"
     )
+    note = stale_audit_note(out, manifest)
+    if note:
+        line += f"\nnote: {note}"
     if differing:
         line += (
             f"\nnote: the config's [{'], ['.join(sorted(differing))}] settings differ from the build's and were "

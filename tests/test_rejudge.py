@@ -186,3 +186,19 @@ def test_the_label_shards_hold_one_schema_and_no_verdict(built):
     joined = shards.join(verdicts, keys=list(KEY))
     assert joined.num_rows == shards.num_rows == verdicts.num_rows
     assert joined.schema.field("accepted").type == pa.bool_()
+
+
+def test_an_audit_report_made_for_other_verdicts_is_flagged_stale(built, tmp_path):
+    out = tmp_path / "labels"
+    shutil.copytree(built, out)
+    assert CliRunner().invoke(cli, ["audit", str(out)]).exit_code == 0
+    from labelgen.manifests.manifest import stale_audit_note
+
+    assert stale_audit_note(out) is None
+    cfg = _tight(tmp_path)
+    result = CliRunner().invoke(cli, ["build", "--out", str(out), "--refilter", "--config", str(cfg), "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert "audit report" in result.output and "stale" in result.output
+    assert "stale" in (stale_audit_note(out) or "")
+    assert CliRunner().invoke(cli, ["audit", str(out)]).exit_code == 0
+    assert stale_audit_note(out) is None

@@ -66,6 +66,15 @@ def _write_figures(ctx: AuditContext, img_dir: Path) -> Figures:
     return fig
 
 
+def _fingerprint(out: Path) -> str | None:
+    from labelgen.manifests.manifest import load_manifest, verdicts_fingerprint
+
+    try:
+        return verdicts_fingerprint(load_manifest(out))
+    except (FileNotFoundError, ValueError):
+        return None
+
+
 def run_audit(out: Path | str, examples: int = 3, by: str = "camera", progress: bool = True) -> AuditResult:
     """Write ``OUT/audit/index.html`` (+ ``img/``, ``summary.json``, ``errors.json``); returns the result.
 
@@ -81,7 +90,14 @@ def run_audit(out: Path | str, examples: int = 3, by: str = "camera", progress: 
     index.write_text(render_html(ctx, fig), encoding="utf-8")
     (audit_dir / "summary.json").write_text(
         json.dumps(
-            {"counts": ctx.counts, "thresholds": ctx.thresholds, f"by_{by}": ctx.by_rows, "warnings": ctx.warnings},
+            {
+                "counts": ctx.counts,
+                "thresholds": ctx.thresholds,
+                f"by_{by}": ctx.by_rows,
+                "warnings": ctx.warnings,
+                # what `stale_audit_note` compares: the verdict tables this report was made from
+                "verdicts_fingerprint": _fingerprint(out),
+            },
             indent=1,
             default=str,
         )

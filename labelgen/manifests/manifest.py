@@ -20,7 +20,14 @@ from labelgen.manifests.schema import SCHEMA_VERSION
 from labelgen.manifests.shards import atomic_write_bytes, read_shard_info
 from labelgen.manifests.store import iter_records
 
-__all__ = ["build_manifest", "write_manifest", "load_manifest", "MANIFEST_NAME"]
+__all__ = [
+    "build_manifest",
+    "write_manifest",
+    "load_manifest",
+    "verdicts_fingerprint",
+    "stale_audit_note",
+    "MANIFEST_NAME",
+]
 
 MANIFEST_NAME = "manifest.json"
 
@@ -151,3 +158,29 @@ def load_manifest(out: Path) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise LabelgenError(f"{path}: manifest is not a JSON object; rebuild it with `labelgen build`")
     return data
+
+
+def verdicts_fingerprint(manifest: dict[str, Any]) -> str:
+    """A digest of every verdict table a manifest lists (path and sha256): it changes whenever
+    any scene is re-judged, so a report made from other verdicts can tell it is stale."""
+    import hashlib
+
+    items = sorted((v.get("path", ""), v.get("sha256", "")) for v in manifest.get("verdicts") or [])
+    return hashlib.sha256(json.dumps(items).encode()).hexdigest()
+
+
+def stale_audit_note(out: Path, manifest: dict[str, Any] | None = None) -> str | None:
+    """A one-line note when ``OUT/audit`` holds a report made for other verdicts than the current
+    ones (``None`` when there is no report or it is current)."""
+    summary = Path(out) / "audit" / "summary.json"
+    try:
+        made_for = json.loads(summary.read_text()).get("verdicts_fingerprint")
+    except (FileNotFoundError, ValueError, AttributeError):
+        return None
+    current = verdicts_fingerprint(manifest if manifest is not None else load_manifest(out))
+    if made_for == current:
+        return None
+    return (
+        f"the audit report {Path(out) / 'audit' / 'index.html'} was made for other verdicts than the current ones "
+        f"(stale); re-run `labelgen audit {out}`"
+    )
