@@ -243,13 +243,16 @@ class Clips(Dataset):
                         ok = False
                         break
                     dist = col["distortion"][i]
+                    with np.errstate(invalid="ignore", over="ignore"):  # non-finite poses: finite=False below
+                        T_world_cam = np.asarray(col["T_world_ego"][i], np.float64).reshape(4, 4) @ np.asarray(
+                            col["T_ego_cam"][i], np.float64
+                        ).reshape(4, 4)
                     per_frame.append(
                         _View(
                             row=i,
                             K=np.asarray(col["K"][i], np.float64).reshape(3, 3),
                             distortion=None if not dist else np.asarray(dist, np.float64),
-                            T_world_cam=np.asarray(col["T_world_ego"][i], np.float64).reshape(4, 4)
-                            @ np.asarray(col["T_ego_cam"][i], np.float64).reshape(4, 4),
+                            T_world_cam=T_world_cam,
                             width=int(col["width"][i]),
                             height=int(col["height"][i]),
                             accepted=bool(col["accepted"][i]),

@@ -226,3 +226,77 @@ def test_a_folder_of_schema_version_1_is_refused_naming_labelgen_upgrade(build, 
     (out / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(SchemaVersionError, match=rf"{path}: .*schema version 1.*`labelgen upgrade {out}`"):
         Clips(out, frames=1, views=1)
+
+
+# --- no non-finite point is ever valid ------------------------------------------------------------
+
+NAN = float("nan")
+# (frame_index, camera) -> (column, index) set to NaN / inf in a hand-written shard
+BROKEN = {
+    (1, "CAM_FRONT"): ("T_world_ego", 3, NAN),
+    (1, "CAM_BACK"): ("K", 0, NAN),
+    (0, "CAM_BACK_RIGHT"): ("T_ego_cam", 7, float("inf")),
+}
+
+
+@pytest.fixture(scope="module")
+def non_finite(build: Path) -> Path:
+    """Hand-written shards: scene ``synth-nan`` with the geometry of BROKEN rows (and the frame pose
+    of every camera of frame 2) made non-finite; scene ``synth-nanref`` whose reference frame pose
+    (frame 0's ``frame_T_world_ego``) is NaN."""
+    src = shard_path(build, SCENE)
+    label_meta, verdict_meta = read_shard_info(src).meta, read_shard_info(verdict_path(build, SCENE)).meta
+    rows = read_scene(build, src).to_pylist()
+    nan_rows, ref_rows = [], []
+    for r in rows:
+        a = {**r, "scene": "synth-nan"}
+        broken = BROKEN.get((r["frame_index"], r["camera"]))
+        if broken:
+            column, i, value = broken
+            a[column] = [*a[column][:i], value, *a[column][i + 1 :]]
+        if r["frame_index"] == 2:
+            a["frame_T_world_ego"] = [NAN] * 16
+        nan_rows.append(a)
+        b = {**r, "scene": "synth-nanref"}
+        if r["frame_index"] == 0:
+            b["frame_T_world_ego"] = [NAN, *b["frame_T_world_ego"][1:]]
+        ref_rows.append(b)
+    out = build.parent / "non-finite"
+    write_scene(out, "synth-nan", nan_rows, label_meta, verdict_meta)
+    write_scene(out, "synth-nanref", ref_rows, label_meta, verdict_meta)
+    write_manifest(out, build_manifest(out))
+    return out
+
+
+def test_a_view_with_non_finite_geometry_has_no_valid_point(non_finite):
+    clips = Clips(non_finite, frames=3, views=6, scenes=["synth-nan"])
+    item = clips[0]
+    cams = item["cameras"]
+    assert torch.isfinite(item["points"]).all()  # never a NaN or inf in points
+    assert torch.all(item["points"][~item["valid"]] == 0)
+    broken = {(f, cams.index(c)) for f, c in BROKEN} | {(2, n) for n in range(6)}  # frame 2: its frame pose
+    for t in range(3):
+        for n in range(6):
+            has = bool(item["valid"][t, n].any())
+            assert has == ((t, n) not in broken), (t, cams[n])
+            if (t, n) in broken:
+                assert torch.all(item["points"][t, n] == 0)
+
+
+def test_a_non_finite_reference_pose_leaves_no_valid_point_in_the_scene(non_finite):
+    item = Clips(non_finite, frames=2, views=6, scenes=["synth-nanref"])[1]  # frames 1, 2: their own poses are fine
+    assert not item["valid"].any() and torch.all(item["points"] == 0)
+    assert torch.isnan(item["ego_poses"]).any()  # the stored poses are passed through as they are
+
+
+def test_the_reader_gives_no_point_for_non_finite_geometry(non_finite):
+    labels = LabelSet(non_finite)
+    for row in labels.rows("synth-nan"):
+        broken = (row["frame_index"], row["camera"]) in BROKEN or row["frame_index"] == 2
+        for frame in ("camera", "ego", "world", "reference"):
+            pts = labels.point_map(row, frame, source="lidar_depth")
+            assert np.isnan(pts).all() if broken else np.isfinite(pts).all(axis=-1).any(), (row, frame)
+            assert np.array_equal(np.isnan(pts).any(axis=-1), np.isnan(pts).all(axis=-1))  # a point is whole or NaN
+    row = next(labels.rows("synth-nanref", frame_index=1))
+    assert np.isfinite(labels.point_map(row, "world", source="lidar_depth")).any()
+    assert np.isnan(labels.point_map(row, "reference", source="lidar_depth")).all()

@@ -515,3 +515,37 @@ def test_duckdb_reads_and_joins_the_folder(sim_build):
     assert len(rows) == 18
     assert {r[:3]: (r[3], list(r[4])) for r in rows} == _expected_verdicts(sim_build)
     assert all(r[5] is None or bytes(r[5]).startswith(b"\x89PNG") for r in rows)
+
+
+# --- integrity: cheap by default, hashes on request -------------------------------------------------
+
+
+def test_opening_hashes_nothing_and_reads_no_data_page(sim_build, monkeypatch):
+    import labelgen.reader as reader
+
+    hashed: list[Path] = []
+    monkeypatch.setattr(reader, "file_sha256", lambda path: hashed.append(Path(path)) or file_sha256(path))
+    labels = LabelSet(sim_build)
+    assert hashed == [] and labels.stats.parquet_bytes == 0 and labels.stats.verdict_tables_read == 0
+    LabelSet(sim_build, verify=True)
+    assert sorted(p.parent.name for p in hashed) == ["shards", "verdicts"]
+
+
+def test_a_hand_written_shard_with_a_nan_pose_gives_no_points(sim_build, tmp_path):
+    rows = store.read_scene(sim_build, shard_path(sim_build, SCENE)).to_pylist()
+    bad = (1, "CAM_FRONT")
+    for r in rows:
+        if (r["frame_index"], r["camera"]) == bad:
+            r["T_world_ego"] = [float("nan"), *r["T_world_ego"][1:]]
+    out = tmp_path / "labels"
+    meta = read_shard_info(shard_path(sim_build, SCENE)).meta
+    store.write_scene(out, SCENE, rows, meta, read_shard_info(verdict_path(sim_build, SCENE)).meta)
+    write_manifest(out, build_manifest(out))
+    labels = LabelSet(out, verify=True)
+    for row in labels.rows(frame_index=1):
+        for frame in ("camera", "ego", "world", "reference"):
+            pts = labels.point_map(row, frame, source="lidar_depth")
+            if row["camera"] == bad[1]:
+                assert np.isnan(pts).all(), frame  # no point of this row is valid, in any frame
+            else:
+                assert np.isfinite(pts).all(axis=-1).sum() == (labels.decode_lidar(row) > 0).sum(), frame
