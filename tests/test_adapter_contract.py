@@ -198,3 +198,41 @@ def test_identity_sha256_cache_is_invalidated_by_a_changed_file(tmp_path: Path, 
     table.write_text('{"a": 2}')  # same size, new content
     os.utime(table, ns=(mtime + 10**9, mtime + 10**9))  # and a new mtime even on coarse file systems
     assert digest() != first
+
+
+_LIDAR_GLOBS = {
+    "nuscenes": "samples/LIDAR_TOP/*.pcd.bin",
+    "kitti": "*/*_sync/velodyne_points/data/*.bin",
+    "ddad": "*/point_cloud/*/*.npz",
+    "waymo": "lidar/*.parquet",
+    "openscene": "sensor_blobs/*/*/MergedPointCloud/*.pcd",
+}
+
+
+@pytest.mark.parametrize("name", DATASETS)
+def test_a_zero_byte_lidar_file_is_an_error_naming_it_not_an_empty_cloud(roots, tmp_path: Path, name: str) -> None:
+    import shutil
+
+    root = Path(shutil.copytree(roots[name], tmp_path / name))
+    files = sorted(root.glob(_LIDAR_GLOBS[name]))
+    assert files
+    for path in files:
+        path.write_bytes(b"")
+    adapter = open_adapter(name, root)
+    frame = next(adapter.frames(adapter.scenes()[0].id))
+    with pytest.raises(DatasetError, match=r"empty \(0 bytes\)") as info:
+        frame.load_points()
+    assert any(str(p.resolve()) in str(info.value) or str(p) in str(info.value) for p in files)
+
+
+@pytest.mark.parametrize("name", DATASETS)
+def test_frames_carry_finite_geometry_and_no_error_on_the_fixtures(roots, name: str) -> None:
+    import numpy as np
+
+    adapter = open_adapter(name, roots[name])
+    for scene in adapter.scenes():
+        for frame in adapter.frames(scene.id):
+            assert frame.error is None and np.all(np.isfinite(frame.T_world_ego))
+            for cam in frame.cameras:
+                assert cam.error is None, cam.error
+                assert all(np.all(np.isfinite(a)) for a in (cam.K, cam.T_ego_cam, cam.T_world_ego))

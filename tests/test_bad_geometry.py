@@ -70,7 +70,8 @@ def check(
     expect_good: bool = True,
 ) -> None:
     """The common assertions: ``bad`` rows are error rows naming every string of ``names``
-    (``kind`` "camera": identity camera geometry; "frame": identity frame pose), the others are
+    (``kind`` "camera": identity camera geometry; "frame": identity frame pose; "lidar": a broken
+    LiDAR file with the geometry as it is), the others are
     not errors, nothing non-finite anywhere, no failed scene."""
     assert manifest["totals"]["failed_scenes"] == 0, manifest.get("failed_scenes")
     assert rows
@@ -88,7 +89,7 @@ def check(
         if kind == "camera":
             assert (r["K"], r["T_ego_cam"], r["T_world_ego"]) == (I3, I4, I4)
             assert "placeholders (identity)" in r["error"]
-        else:
+        elif kind == "frame":
             assert r["frame_T_world_ego"] == I4
         assert r["depth"] is None and r["lidar_depth"] is None
     if expect_good:
@@ -481,3 +482,11 @@ def test_kitti_drive_unchanged_build_has_no_error_rows(tmp_path, model) -> None:
     rows, manifest = build(tmp_path, model, "kitti", fx.root)
     assert manifest["totals"]["errors"] == 0 and {r["camera"] for r in rows} == {"image_02", "image_03"}
     assert all(r["scene"] == DRIVE for r in rows)
+
+
+def test_zero_byte_lidar_file_is_an_error_row_naming_it_not_few_lidar_points(tmp_path, model) -> None:
+    fx = write_kitti_fixture(tmp_path / "kitti", frames=6)
+    empty = fx.drive_dir / "velodyne_points" / "data" / "0000000005.bin"
+    empty.write_bytes(b"")
+    rows, manifest = build(tmp_path, model, "kitti", fx.root)
+    check(rows, manifest, lambda r: r["frame_index"] == 1, [str(empty), "empty (0 bytes)"], "lidar")

@@ -382,3 +382,25 @@ def test_labelgen_build_on_the_sample_writes_valid_shards(tmp_path: Path) -> Non
     assert all(r["error"] is None and r["dataset"] == "ddad" and r["split"] == "train" for r in rows)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["totals"]["images"] == 9 and manifest["totals"]["errors"] == 0
+
+
+def test_scene_ids_are_unique_or_an_error_naming_the_dataset_json(tmp_path: Path) -> None:
+    fx = write_ddad_fixture(tmp_path / "ddad", scenes=("000000", "000001"), samples=1)
+    ds_path = fx.root / "ddad.json"
+    ds = json.loads(ds_path.read_text())
+    rel = fx.scene_json["000000"]
+    ds["scene_splits"]["0"]["filenames"].append("./" + rel)  # the same file spelled differently: listed once
+    ds_path.write_text(json.dumps(ds))
+    assert [s.id for s in open_adapter("ddad", fx.root).scenes()] == ["000000", "000001"]
+    # a second scene JSON in folder 000000 gets a suffixed id; a folder named like that suffix collides
+    other = fx.root / "000000" / "scene_other.json"
+    other.write_text((fx.root / rel).read_text())
+    clash = fx.root / "000000_scene_other" / "scene_x.json"
+    clash.parent.mkdir()
+    clash.write_text((fx.root / rel).read_text())
+    ds["scene_splits"]["0"]["filenames"] += ["000000_scene_other/scene_x.json", "000000/scene_other.json"]
+    ds_path.write_text(json.dumps(ds))
+    with pytest.raises(
+        DatasetError, match=r"ddad\.json: scene_splits list .* both give the scene id '000000_scene_other'"
+    ):
+        open_adapter("ddad", fx.root).scenes()

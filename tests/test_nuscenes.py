@@ -613,3 +613,14 @@ def test_projection_matches_devkit_map_pointcloud_to_image(monkeypatch, as_float
             edge = np.minimum.reduce([np.abs(u[r] - 1), np.abs(u[r] - cam.width + 1), np.abs(v[r] - 1)])
             edge = np.minimum(edge, np.abs(v[r] - cam.height + 1))
             assert np.all(edge < px_tol), f"{cam.name}: point sets differ away from the border"
+
+
+def test_two_scenes_with_the_same_name_are_an_error_naming_the_table(fixture_root) -> None:
+    root, _ = fixture_root
+    path = root / "v1.0-mini" / "scene.json"
+    scenes = json.loads(path.read_text())
+    path.write_text(json.dumps([*scenes, {**scenes[0], "token": "scene_dup"}]))
+    with pytest.raises(
+        DatasetError, match=r"scene\.json: two scene records are named 'scene-0001' \(tokens scene0 and scene_dup\)"
+    ):
+        NuScenesAdapter(root).scenes()

@@ -726,3 +726,36 @@ def test_large_legitimate_numpy_pickles_still_load(protocol):
     (got,) = safe_loads(data, "big.pkl")
     np.testing.assert_array_equal(got["lidar"], obj[0]["lidar"])
     assert got["names"] == {"CAM_F0", "CAM_B0"} and got["t"] == 5
+
+
+def test_one_bad_log_fails_only_its_scenes_and_one_bad_image_path_only_its_row(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+    from tiny_models import make_onnx_depth_model
+
+    from labelgen.cli import cli
+
+    fx = write_openscene_fixture(tmp_path / "os", logs=3, frames=2, scenes_per_log=1, ground_points=50)
+    meta = fx.root / "meta_datas" / "mini"
+    broken = meta / f"{fx.logs[1]}.pkl"
+    broken.write_bytes(broken.read_bytes()[:100])  # truncated download
+    infos = fx.infos[fx.logs[2]]
+    infos[1]["cams"]["CAM_R0"]["data_path"] = "../../../outside.jpg"
+    rewrite_pickle(meta / f"{fx.logs[2]}.pkl", infos)
+    model = make_onnx_depth_model(tmp_path / "tiny.onnx")
+    out = tmp_path / "out"
+    args = ["build", "--dataset", "openscene", "--root", str(fx.root), "--model", str(model), "--out", str(out)]
+    result = CliRunner().invoke(cli, [*args, "--quiet"])
+    assert result.exit_code == 1, result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    (failed,) = manifest["failed_scenes"]
+    assert failed["scene"] == fx.logs[1] and f"{broken}: not a readable pickle" in failed["error"]
+    assert manifest["totals"]["scenes"] == 2 and manifest["totals"]["images"] == 2 * 2 * 8
+    assert manifest["totals"]["errors"] == 1  # the one camera with the bad path, nothing else
+    import pyarrow.parquet as pq
+
+    rows = [r for p in sorted((out / "shards").glob("*.parquet")) for r in pq.read_table(p).to_pylist()]
+    (bad,) = [r for r in rows if r["error"]]
+    assert (bad["camera"], bad["frame_index"], bad["image_path"]) == ("CAM_R0", 1, "../../../outside.jpg")
+    assert "escapes the dataset root" in bad["error"]

@@ -510,3 +510,30 @@ def test_rolling_shutter_is_what_the_build_projects_and_can_be_turned_off(fixtur
     off = _frames(fixture64, rolling_shutter=False)[0].cameras[1]
     assert off.projector is None and off.meta["rolling_shutter"] == "global_approx"
     np.testing.assert_array_equal(_prepare(scene, frame, off, points, None, cfg).lidar_depth, global_only)
+
+
+def test_segment_missing_its_vehicle_pose_is_a_failed_scene_in_the_manifest(tmp_path):
+    from click.testing import CliRunner
+    from tiny_models import make_onnx_depth_model
+
+    from labelgen.cli import cli
+
+    root = tmp_path / "waymo"
+    good = write_waymo_fixture(root, segment="1111111111111111111_1000_000_1020_000", frames=3)
+    bad = write_waymo_fixture(root, segment="2222222222222222222_1000_000_1020_000", frames=3)
+    missing = root / "vehicle_pose" / f"{bad.segment}.parquet"
+    missing.unlink()
+    adapter = _adapter(root)
+    assert [s.id for s in adapter.scenes()] == [good.segment, bad.segment]  # listed, not skipped
+    with pytest.raises(DatasetError, match=rf"{missing}: missing Waymo v2 component file: segment .* no vehicle_pose"):
+        next(adapter.frames(bad.segment))
+    model = make_onnx_depth_model(tmp_path / "tiny.onnx")
+    out = tmp_path / "out"
+    args = ["build", "--dataset", "waymo", "--root", str(root), "--model", str(model), "--out", str(out), "--quiet"]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 1, result.output
+    assert f"scene {bad.segment} failed: DatasetError: {missing}" in result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["totals"]["failed_scenes"] == 1 and manifest["totals"]["scenes"] == 1
+    (failed,) = manifest["failed_scenes"]
+    assert failed["scene"] == bad.segment and str(missing) in failed["error"]

@@ -286,10 +286,10 @@ class DdadAdapter(Adapter):
             seen: set[str] = set()
             for sid in self._split_ids(list(splits)):
                 for rel in (splits[sid] or {}).get("filenames", []):
-                    if rel in seen:
-                        continue  # listed in an earlier split
-                    seen.add(rel)
-                    p = PurePosixPath(rel)
+                    if posixpath.normpath(str(rel)) in seen:
+                        continue  # listed before (in an earlier split, or spelled differently)
+                    seen.add(posixpath.normpath(str(rel)))
+                    p = PurePosixPath(posixpath.normpath(str(rel)))
                     sid_name = p.parent.as_posix() if p.parent.as_posix() not in ("", ".") else p.stem
                     if sid_name in out:
                         sid_name = f"{sid_name}_{p.stem}"

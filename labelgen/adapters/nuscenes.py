@@ -408,7 +408,7 @@ class NuScenesAdapter(Adapter):
             raise DatasetError(f"{path}: cannot read LiDAR file ({e})") from e
         if not raw:
             raise DatasetError(
-                f"{path}: LiDAR file is empty (0 bytes; sample_data {sd['token']}); re-extract the nuScenes "
+                f"{path}: LiDAR file is empty (0 bytes), sample_data {sd['token']}; re-extract the nuScenes "
                 f"{'samples' if sd['is_key_frame'] else 'sweeps'}/ archive"
             )
         if len(raw) % _BYTES_PER_POINT:
