@@ -97,7 +97,7 @@ def intrinsics(K: Any, where: str, what: str = "camera intrinsics") -> np.ndarra
     K = _array(K, (3, 3), where, what)
     fx, fy = K[0, 0], K[1, 1]
     if not (fx > 0 and fy > 0):
-        raise GeometryError(f"{where}: {what} have fx={fx:g}, fy={fy:g}; expected positive focal lengths")
+        raise GeometryError(f"{where}: {what}: fx={fx:g}, fy={fy:g}; expected positive focal lengths")
     if np.abs(K[2] - (0.0, 0.0, 1.0)).max() > K_LAST_ROW_TOL:
         raise GeometryError(f"{where}: {what} last row is {K[2].tolist()}, expected [0, 0, 1] (a pinhole K)")
     return K
