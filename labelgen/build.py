@@ -28,6 +28,7 @@ from labelgen.config import dump_toml, label_config, label_hash, verdict_hash
 from labelgen.errors import LabelgenError
 from labelgen.filters.rules import thresholds_for
 from labelgen.manifests.claims import claim, live_claim, release_all
+from labelgen.manifests.codec import check_codec
 from labelgen.manifests.manifest import build_manifest, stale_audit_note, write_manifest
 from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporaries, file_sha256
 from labelgen.manifests.store import file_matches, iter_records, read_record, write_failure, write_record
@@ -294,8 +295,10 @@ def _run_planned(
         notes.append(f"thresholds changed: re-judged {len(plan.rejudge)} scenes from stored metrics, {how}")
 
     if plan.label:
-        # Load the model here once, so a model that cannot load is one clear error before any
-        # scene runs (in-process builds reuse this instance; worker processes load their own).
+        # The depth codec's optional package, and the model, are checked here once, so either
+        # is one clear error before any scene runs (in-process builds reuse this model instance;
+        # worker processes load their own).
+        check_codec(req.config.output.depth_codec)
         scene_task.open_model(req)
     jobs = [_job(req, s, label_meta) for s in plan.label]
     total = sum((s.num_images or 0) for s in plan.label) or None

@@ -30,6 +30,7 @@ else:  # pragma: no cover
 from labelgen.adapters import dataset_names
 from labelgen.errors import ConfigError
 from labelgen.geometry import ProjectionParams
+from labelgen.manifests.codec import CODECS
 from labelgen.thresholds import normalise_filter_config
 
 __all__ = [
@@ -76,6 +77,10 @@ class ModelConfig:
 class OutputConfig:
     embed_images: bool = False
     row_group_rows: int = 24
+    # Encoding of the dense `depth` blobs (labelgen.manifests.codec.CODECS). Not in the label hash:
+    # it changes the stored bytes, not the labels beyond the codec's documented error bound;
+    # `labelgen upgrade OUT --depth-codec X` converts an existing build.
+    depth_codec: str = "png16"
 
 
 @dataclass
@@ -109,6 +114,8 @@ class Config:
             raise ConfigError("model.batch_size must be >= 1")
         if self.output.row_group_rows < 1:
             raise ConfigError("output.row_group_rows must be >= 1")
+        if self.output.depth_codec not in CODECS:
+            raise ConfigError(f"output.depth_codec must be one of {', '.join(CODECS)}, not {self.output.depth_codec!r}")
 
 
 def _merge_section(obj: Any, values: dict[str, Any], prefix: str) -> None:
@@ -197,7 +204,9 @@ def canonical_json(obj: Any) -> str:
 
 # Config sections that determine the label blobs (with the model, the dataset selection and the
 # input data). [filter] only decides verdicts; [model] batch_size and output.row_group_rows change
-# how the work is done or laid out, not what is stored.
+# how the work is done or laid out, not what is stored; output.depth_codec changes the encoding of
+# the stored labels, not their values beyond the codec's error bound (recorded per column in the
+# shard metadata instead).
 LABEL_SECTIONS = ("projection", "lidar", "align")
 LABEL_OUTPUT_KEYS = ("embed_images",)
 

@@ -35,7 +35,7 @@ from labelgen.config import Config
 from labelgen.depth.base import DepthInput, DepthModel, DepthModelError, DepthOutput, batch_key, predict_checked
 from labelgen.filters.metrics import compute_metrics
 from labelgen.geometry import ProjectionParams, SparseDepth, lidar_depth_sparse, sparse_depth_from_pixels
-from labelgen.manifests.codec import encode_depth_png16
+from labelgen.manifests.codec import DEFAULT_CODEC, encode_depth, encode_depth_png16
 from labelgen.manifests.records import Alignment, ImageGeometry, ImageIdentity, ImageRecord, Metrics
 from labelgen.types import Camera, Frame, Scene
 
@@ -77,6 +77,7 @@ class SceneSettings:
     align_trunc: float | None
     align_min_points: int
     embed_images: bool
+    depth_codec: str = DEFAULT_CODEC  # the dense label's codec (output.depth_codec)
 
     @classmethod
     def from_config(cls, cfg: Config | SceneSettings) -> SceneSettings:
@@ -88,6 +89,7 @@ class SceneSettings:
             align_trunc=cfg.align.trunc or None,
             align_min_points=cfg.align.min_points,
             embed_images=bool(cfg.output.embed_images),
+            depth_codec=cfg.output.depth_codec,
         )
 
 
@@ -190,13 +192,14 @@ def label_image(
     if isinstance(output, BaseException):
         rec.error = _message(output, pending.camera.image_path)
         return rec
-    res, _ = align_depth(output.depth, output.mask, pending.lidar, cfg)
+    settings = SceneSettings.from_config(cfg)
+    res, _ = align_depth(output.depth, output.mask, pending.lidar, settings)
     rec.alignment = Alignment.from_result(res)
     aligned = None
     if not res.degenerate:
         aligned = np.where(output.mask, res.scale * output.depth + res.shift, 0.0).astype(np.float32)
         aligned[aligned <= 0] = 0.0
-        rec.depth = encode_depth_png16(aligned)
+        rec.depth = encode_depth(aligned, settings.depth_codec)
     rec.metrics = Metrics.from_mapping(compute_metrics(pending.image, pending.lidar, output.mask, aligned))
     return rec
 

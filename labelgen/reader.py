@@ -77,7 +77,7 @@ import pyarrow.parquet as pq
 
 from labelgen.errors import LabelgenError
 from labelgen.geometry import inv_T, unproject_depth
-from labelgen.manifests.codec import CodecError, decode_depth_png16
+from labelgen.manifests.codec import CodecError, CodecUnavailableError, decode_depth
 from labelgen.manifests.manifest import MANIFEST_NAME, load_manifest
 from labelgen.manifests.schema import (
     BLOB_COLUMNS,
@@ -774,7 +774,9 @@ class LabelSet:
             why = f"the row has error {row.get('error')!r}" if row.get("error") else "the alignment was degenerate"
             raise ReaderError(f"{where} has no {column!r} ({why}); select accepted rows or fall back to lidar_depth")
         try:
-            depth = decode_depth_png16(blob)
+            depth = decode_depth(blob, self._codec_of(row, column))
+        except CodecUnavailableError as exc:
+            raise ReaderError(f"{where}: {exc}") from None
         except CodecError as exc:
             raise ReaderError(f"{where}: {column} does not decode ({exc}); rebuild the scene") from None
         if depth.shape != (row["height"], row["width"]):
@@ -782,6 +784,15 @@ class LabelSet:
                 f"{where}: {column} is {depth.shape[::-1]} but the row says {row['width']}x{row['height']}"
             )
         return depth
+
+    def _codec_of(self, row: Mapping[str, Any], column: str) -> str | None:
+        """The codec the row's shard records for ``column`` (None: unknown, sniffed from the blob;
+        shards written before codecs were selectable record none and hold PNG-16)."""
+        try:
+            codecs = self.shard_meta(row["scene"]).get("codecs")
+        except (ReaderError, KeyError):
+            return None
+        return codecs.get(column) if isinstance(codecs, dict) else None
 
     def read_image(self, row: Mapping[str, Any]) -> np.ndarray:
         """The row's camera image, (H, W, 3) uint8 RGB: the embedded bytes, else the dataset file."""

@@ -112,8 +112,8 @@ def test_audit_decodes_depth_only_for_the_worst_examples(build, tmp_path, monkey
     out = tmp_path / "labels"
     shutil.copytree(build, out)
     calls = []
-    real = ins.decode_depth_png16
-    monkeypatch.setattr(ins, "decode_depth_png16", lambda b: calls.append(1) or real(b))
+    real = ins.decode_depth
+    monkeypatch.setattr(ins, "decode_depth", lambda b: calls.append(1) or real(b))
     run_audit(out, examples=0, progress=False)
     assert calls == []  # histograms, sensitivity and tables come from the scalar columns
     run_audit(out, examples=1, progress=False)

@@ -41,7 +41,7 @@ import numpy as np
 
 from labelgen.errors import LabelgenError
 from labelgen.geometry import inv_T, unproject_depth
-from labelgen.manifests.codec import CodecError, decode_depth_png16
+from labelgen.manifests.codec import CodecError, decode_depth
 from labelgen.manifests.schema import BLOB_COLUMNS, COLUMNS, METRIC_COLUMNS
 from labelgen.manifests.shards import shard_path
 from labelgen.reader import LabelSet, ReaderError
@@ -227,7 +227,7 @@ def _decode(blob: bytes | None, what: str) -> np.ndarray | None:
     if blob is None:
         return None
     try:
-        return decode_depth_png16(blob)
+        return decode_depth(blob)  # any codec, by its magic bytes
     except CodecError as exc:
         raise InspectError(f"{what}: {exc} (run `labelgen verify` on the build)") from None
 

@@ -49,7 +49,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from labelgen.manifests.codec import CodecError, decode_depth_png16
+from labelgen.manifests.codec import CodecError, decode_depth
 from labelgen.manifests.manifest import MANIFEST_NAME
 from labelgen.manifests.schema import KEY, VERDICT_FIELDS, shard_schema, verdict_schema
 from labelgen.manifests.shards import META_KEY, file_sha256, shard_name
@@ -438,7 +438,7 @@ def _verify_blobs(
                         report.images += 1
                     continue
                 try:
-                    arr = decode_depth_png16(blob)
+                    arr = decode_depth(blob)  # any codec, by its magic bytes
                 except CodecError as exc:
                     bad[name] += 1
                     if bad[name] <= _MAX_LISTED:

@@ -10,9 +10,10 @@ random id), fsynced, and renamed: a file that exists under its final name is com
 sha256 of a Parquet file is computed from the bytes as they are written (not by reading the file
 back), so what a record says about a file is what the writer wrote.
 
-Parquet key-value metadata (key ``labelgen``) records the schema version, codec, units, labelgen
-version, the scene and the hash that decides resumes (label hash for shards, verdict hash for
-verdict tables), so a folder can be understood from its files alone.
+Parquet key-value metadata (key ``labelgen``) records the schema version, the codec of each depth
+blob column (``codecs``), units, labelgen version, the scene and the hash that decides resumes
+(label hash for shards, verdict hash for verdict tables), so a folder can be understood from its
+files alone.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import pyarrow.parquet as pq
 from labelgen import __version__
 from labelgen.errors import BuildFolderError
 from labelgen.faults import fault_point
+from labelgen.manifests.codec import CODEC_IDS, DEFAULT_CODEC, canonical_codec, codec_units
 from labelgen.manifests.records import check_row
 from labelgen.manifests.schema import (
     CODEC,
@@ -50,6 +52,8 @@ __all__ = [
     "ShardInfo",
     "WrittenFile",
     "shard_name",
+    "shard_codecs",
+    "BLOB_CODEC_COLUMNS",
     "shard_path",
     "verdict_path",
     "write_shard",
@@ -73,6 +77,7 @@ PARQUET_OPTIONS: dict[str, Any] = {
     "write_statistics": True,
 }
 UNITS = {"depth": "m (png16: value/256)", "lidar_depth": "m (png16: value/256)", "timestamp_us": "us", "K": "px"}
+BLOB_CODEC_COLUMNS = ("depth", "lidar_depth")
 # Temporary files of other writers older than this are taken as abandoned (a killed job).
 STALE_TEMP_AGE_S = 24 * 3600.0
 _WRITER = f"{re.sub(r'[^A-Za-z0-9-]', '-', socket.gethostname())[:32]}-{os.getpid()}"
@@ -256,23 +261,44 @@ def _with_meta(schema: pa.Schema, meta: dict[str, Any]) -> pa.Schema:
     return schema.with_metadata({META_KEY: json.dumps(meta, sort_keys=True).encode()})
 
 
+def shard_codecs(meta: dict[str, Any]) -> dict[str, str]:
+    """The codec of each depth blob column of a shard from its metadata: its ``codecs`` key, else
+    (a shard written before codecs were selectable) PNG-16 for both."""
+    codecs = meta.get("codecs") if isinstance(meta.get("codecs"), dict) else {}
+    return {col: canonical_codec(codecs.get(col, DEFAULT_CODEC)) for col in BLOB_CODEC_COLUMNS}
+
+
 def write_shard(
-    path: Path, rows: Iterable[dict[str, Any]], meta: dict[str, Any], row_group_rows: int = 24
+    path: Path,
+    rows: Iterable[dict[str, Any]],
+    meta: dict[str, Any],
+    row_group_rows: int = 24,
+    codecs: dict[str, str] | None = None,
 ) -> WrittenFile:
     """Stream label rows (``ImageRecord.label_row()`` dicts) into ``path`` atomically.
 
     Each row must have exactly the label columns of the schema (a misspelt or missing field is a
     :class:`~labelgen.manifests.records.SchemaError`, before anything is renamed into place).
     Rows are written one row group at a time, so memory is bounded by ``row_group_rows`` rows.
+
+    ``codecs`` (column -> codec of ``labelgen.manifests.codec``) is recorded in the metadata;
+    by default ``depth`` is in the ``output.depth_codec`` of ``meta["config"]`` (the config the
+    pipeline encoded with) and ``lidar_depth`` in PNG-16.
     """
+    if codecs is None:
+        output = (meta.get("config") or {}).get("output") or {}
+        codecs = {"depth": output.get("depth_codec", DEFAULT_CODEC)}
+    codecs = {col: canonical_codec(codecs.get(col, DEFAULT_CODEC)) for col in BLOB_CODEC_COLUMNS}
     full_meta = {
         "schema_version": SCHEMA_VERSION,
         "metrics_version": METRICS_VERSION,
-        "codec": CODEC,
-        "units": UNITS,
         "labelgen_version": __version__,
         "kind": "labels",
         **meta,
+        # what the blobs are in: the legacy key names the depth column's codec
+        "codec": CODEC if codecs["depth"] == DEFAULT_CODEC else CODEC_IDS[codecs["depth"]],
+        "codecs": codecs,
+        "units": {**UNITS, **{col: codec_units(c) for col, c in codecs.items()}},
     }
     schema = _with_meta(shard_schema(), full_meta)
 
