@@ -1,4 +1,4 @@
-"""Audit (and verify) time of a large build: a demo build replicated to >= 10,000 rows.
+"""Audit, verify, reader-open and resume time of a large build: a demo build replicated to >= 10,000 rows.
 
 Usage: .venv/bin/python bench/audit_scale.py [--rows 10000] [--rows-per-shard 120] [--work /tmp/audit-scale]
 
@@ -9,14 +9,27 @@ The demo build (synthetic world, sim model) is labelled once; its rows (label co
 their verdicts) are then replicated into new scenes with new ids (metrics jittered by ~1% so
 histograms are not spikes; verdicts, depth blobs and images unchanged), each written as the build
 writes a scene (``labelgen.manifests.store.write_scene``: label shard, verdict table, record), and
-the manifest is built from the records. Prints a table of the wall time of ``labelgen audit`` (with
-and without example images) and ``labelgen verify``.
+the manifest is built from the records. Prints two tables of wall times:
+
+* ``labelgen audit`` (with and without example images), ``labelgen verify``, opening a
+  ``LabelSet`` (the default cheap checks: manifest, records listing, stat calls, footers; and
+  ``verify=True``: every file re-hashed, records, footers, every page read) and a ``Clips`` index;
+* a ``labelgen build`` resume of the folder (``labelgen.build.run_build`` with the demo's request,
+  the adapter's scene list replaced by the replica ids, so the label and verdict hashes match every
+  record): every scene current (the planner reads each record and stats both files), then every
+  shard's mtime changed (``os.utime``: each shard is re-hashed once and its record rewritten), then
+  current again. ``of which plan`` is the planner alone; the rest is opening the adapter, the model
+  fingerprint, records read for the dataset check and the manifest, and writing the manifest.
+
+Files are read through the page cache (a second read of the folder is not a cold read).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import shutil
 import tempfile
 import time
@@ -35,9 +48,19 @@ def _current(out: Path) -> bool:
         return False
 
 
-def demo_build(work: Path) -> Path:
-    from labelgen.build import BuildRequest, run_build
+def demo_request(work: Path, out: Path):
+    """The ``BuildRequest`` of the demo build, writing into ``out``."""
+    from labelgen.build import BuildRequest
     from labelgen.config import load_config
+
+    root = next((work / "demo" / "world").rglob("v1.0-mini")).parent
+    return BuildRequest(
+        dataset="nuscenes", root=str(root), out=str(out), model="sim", config=load_config(None), version="v1.0-mini"
+    )
+
+
+def demo_build(work: Path) -> Path:
+    from labelgen.build import run_build
     from labelgen.synthetic import generate_world
 
     out = work / "demo" / "labels"
@@ -45,12 +68,60 @@ def demo_build(work: Path) -> Path:
         return out
     shutil.rmtree(work / "demo", ignore_errors=True)  # absent, or left by a labelgen of another schema
     generate_world(work / "demo" / "world", scenes=2, samples=4, seed=0, inject=True)
-    root = next((work / "demo" / "world").rglob("v1.0-mini")).parent
-    req = BuildRequest(
-        dataset="nuscenes", root=str(root), out=str(out), model="sim", config=load_config(None), version="v1.0-mini"
-    )
-    run_build(req, show_progress=False)
+    run_build(demo_request(work, out), show_progress=False)
     return out
+
+
+class _Renamed:
+    """The demo's adapter listing the replica scenes (same dataset, split and options) instead of its own."""
+
+    def __init__(self, adapter, ids: list[str]) -> None:
+        template = adapter.scenes()[0]
+        self._adapter = adapter
+        self._scenes = [dataclasses.replace(template, id=i) for i in ids]
+
+    def scenes(self):
+        return list(self._scenes)
+
+    def __getattr__(self, name):
+        return getattr(self._adapter, name)
+
+
+def resume_timings(work: Path, big: Path) -> list[tuple[str, float, float, str]]:
+    """(case, wall s, of which plan s, summary line) of ``run_build`` resumes of ``big``."""
+    import labelgen.build as build
+    from labelgen import scene_task
+
+    ids = sorted(json.loads(p.read_text())["scene"] for p in (big / "records").glob("*.json"))
+    req = demo_request(work, big)
+    real_open, real_plan = scene_task.open_adapter, build.plan_build
+    plan_s: list[float] = []
+
+    def timed_plan(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return real_plan(*args, **kwargs)
+        finally:
+            plan_s.append(time.perf_counter() - t0)
+
+    def run(case: str) -> tuple[str, float, float, str]:
+        plan_s.clear()
+        t0 = time.perf_counter()
+        summary = build.run_build(req, show_progress=False)
+        return case, time.perf_counter() - t0, sum(plan_s), summary.line().split(" (")[0]
+
+    scene_task.open_adapter = lambda r: _Renamed(real_open(r), ids)
+    build.plan_build = timed_plan
+    try:
+        results = [run("every scene current")]
+        for path in (big / "shards").glob("*.parquet"):  # new mtimes, same bytes
+            st = path.stat()
+            os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+        results.append(run("every shard's mtime changed (re-hash)"))
+        results.append(run("current again (records updated)"))
+    finally:
+        scene_task.open_adapter, build.plan_build = real_open, real_plan
+    return results
 
 
 def replicate(src: Path, dst: Path, rows: int, rows_per_shard: int, seed: int = 0) -> tuple[int, int, int]:
@@ -104,6 +175,8 @@ def main() -> None:
     args = ap.parse_args()
     from labelgen.audit.report import run_audit
     from labelgen.audit.verify import verify_build
+    from labelgen.reader import LabelSet
+    from labelgen.torch import Clips
 
     t0 = time.perf_counter()
     tmp = None
@@ -121,6 +194,9 @@ def main() -> None:
         ("audit --examples 3", lambda: run_audit(big, examples=3, progress=False)),
         ("audit --examples 0", lambda: run_audit(big, examples=0, progress=False)),
         ("verify (sha256 + decode every blob)", lambda: verify_build(big)),
+        ("LabelSet open (cheap checks)", lambda: LabelSet(big)),
+        ("LabelSet open, verify=True", lambda: LabelSet(big, verify=True)),
+        ("Clips open (index, T=2 N=6)", lambda: Clips(big, frames=2, views=6)),
     ):
         t0 = time.perf_counter()
         res = fn()
@@ -130,7 +206,12 @@ def main() -> None:
     )
     print(f"{'command':40s} {'wall s':>8s} {'rows/s':>9s} {'ok':>4s}")
     for label, dt, ok in results:
-        print(f"{label:40s} {dt:8.2f} {rows / dt:9.0f} {str(ok):>4s}")
+        print(f"{label:40s} {dt:8.3f} {rows / dt:9.0f} {str(ok):>4s}")
+    print()
+    print(f"labelgen build resume of {rows} rows in {shards} scenes")
+    print(f"{'case':40s} {'wall s':>8s} {'plan s':>8s}  summary")
+    for case, dt, plan, line in resume_timings(args.work, big):
+        print(f"{case:40s} {dt:8.3f} {plan:8.3f}  {line}")
     if tmp is not None:
         tmp.cleanup()
 
