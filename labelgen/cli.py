@@ -17,6 +17,7 @@ import click
 
 from labelgen import __version__
 from labelgen.cli_errors import LabelgenGroup
+from labelgen.manifests.codec import CODECS
 
 EPILOG_BUILD = """\b
 Examples:
@@ -272,15 +273,23 @@ def clean(out) -> None:
 
 @cli.command()
 @click.argument("out", type=click.Path(file_okay=False, exists=True))
-def upgrade(out) -> None:
-    """Convert a build folder written by an older labelgen to the current schema (no model run).
+@click.option(
+    "--depth-codec",
+    type=click.Choice(CODECS),
+    default=None,
+    help="Also re-encode the dense depth labels in this codec (output.depth_codec; no model run).",
+)
+def upgrade(out, depth_codec) -> None:
+    """Convert a build folder written by an older labelgen to the current schema (no model run),
+    and with --depth-codec transcode its dense depth labels.
 
     \b
     Example: labelgen upgrade /labels/nuscenes-mini
+             labelgen upgrade /labels/nuscenes-mini --depth-codec jpegls
     """
     from labelgen.upgrade import upgrade_build
 
-    click.echo(upgrade_build(Path(out)))
+    click.echo(upgrade_build(Path(out), depth_codec=depth_codec))
 
 
 @cli.command()

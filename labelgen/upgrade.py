@@ -1,6 +1,6 @@
 """``labelgen upgrade OUT``: bring a build folder to the current schema from its stored files, no model.
 
-Public: :func:`upgrade_build`, :func:`folder_schema_version`.
+Public: :func:`upgrade_build`, :func:`transcode_build`, :func:`folder_schema_version`.
 
 * Schema version 1 (verdict columns inside the shards, no ``verdicts/`` or ``records/``): each
   shard is rewritten without its verdict columns (every other column, the depth blobs included,
@@ -9,11 +9,22 @@ Public: :func:`upgrade_build`, :func:`folder_schema_version`.
   a later ``labelgen build`` into it relabels its scenes; reading, auditing, verifying and
   re-judging (``labelgen build --out OUT --refilter``) work at once.
 * Current schema: nothing to do (said so).
+* ``--depth-codec X`` (:func:`transcode_build`, after any schema upgrade): every shard whose
+  ``depth`` column is in another codec is rewritten with its dense labels re-encoded in ``X``
+  (``labelgen.manifests.codec``), every other column copied value for value, and its record and
+  the manifest are updated; label and verdict hashes stay (the codec is an encoding, not part of
+  the label hash) and no model runs. Between ``png16``, ``jpegls`` and ``jpegxl`` this is exact
+  (the same uint16 values); into ``log16`` or ``lerc`` the labels move by at most that codec's
+  bound (plus the source codec's, against the labels before their first encoding). An
+  interrupted run leaves every shard readable in one codec or the other; re-running finishes it.
 """
 
 from __future__ import annotations
 
+import copy
 import json
+import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,14 +33,23 @@ import pyarrow.parquet as pq
 from labelgen.config import verdict_hash
 from labelgen.errors import LabelgenError
 from labelgen.filters.rules import thresholds_for
+from labelgen.manifests.codec import CodecError, check_codec, decode_depth, encode_depth
 from labelgen.manifests.manifest import build_manifest, write_manifest
 from labelgen.manifests.schema import KEY, LABEL_FIELDS, SCHEMA_VERSION, VERDICT_FIELDS
-from labelgen.manifests.shards import META_KEY, clean_stale_temporaries, shard_path, write_shard
-from labelgen.manifests.store import write_record, write_scene_verdicts
+from labelgen.manifests.shards import (
+    META_KEY,
+    clean_stale_temporaries,
+    file_sha256,
+    read_shard_info,
+    shard_codecs,
+    shard_path,
+    write_shard,
+)
+from labelgen.manifests.store import file_matches, iter_records, write_record, write_scene_verdicts
 from labelgen.rejudge import rules_identity
 from labelgen.scene_task import verdict_meta
 
-__all__ = ["upgrade_build", "folder_schema_version"]
+__all__ = ["upgrade_build", "transcode_build", "folder_schema_version"]
 
 
 def _meta(path: Path) -> dict[str, Any]:
@@ -105,16 +125,28 @@ def _upgrade_v1_shard(out: Path, path: Path) -> str:
     return scene
 
 
-def upgrade_build(out: Path) -> str:
-    """Upgrade ``out`` in place; returns a one-line summary."""
+def upgrade_build(out: Path, depth_codec: str | None = None) -> str:
+    """Upgrade ``out`` in place, then (``depth_codec``) transcode its dense labels; returns a
+    one-line summary."""
     out = Path(out)
+    if depth_codec is not None:
+        check_codec(depth_codec)  # an unknown or unavailable codec fails before anything is written
     if not (out / "shards").is_dir():
         raise LabelgenError(f"{out}: no shards/ folder; is this a labelgen build folder?")
     version = folder_schema_version(out)
     if version is None:
         raise LabelgenError(f"{out}/shards: no shards to upgrade")
     if version == SCHEMA_VERSION:
+        if depth_codec is not None:
+            return transcode_build(out, depth_codec)
         return f"{out}: already at schema version {SCHEMA_VERSION}; nothing to do"
+    summary = _upgrade_schema(out, version)
+    if depth_codec is not None:
+        summary += "; " + transcode_build(out, depth_codec)
+    return summary
+
+
+def _upgrade_schema(out: Path, version: Any) -> str:
     if version != 1:
         raise LabelgenError(f"{out}: schema version {version!r} cannot be upgraded by this labelgen; rebuild it")
     for sub in ("shards", "verdicts", "records"):
@@ -129,4 +161,87 @@ def upgrade_build(out: Path) -> str:
     return (
         f"upgraded {len(scenes)} scenes from schema version 1 to {SCHEMA_VERSION} (blobs copied, verdicts kept, "
         "no model run); a later `labelgen build` into this folder relabels its scenes (version 1 had no label hash)"
+    )
+
+
+# -- transcoding the dense labels ------------------------------------------------------------------
+_WRITER_KEYS = ("codec", "codecs", "units")  # write_shard records these from the codecs it is given
+
+
+def _transcoded_rows(path: Path, target: str, source: str, batch_rows: int) -> Iterator[dict[str, Any]]:
+    pf = pq.ParquetFile(path)
+    names = pf.schema_arrow.names
+    for batch in pf.iter_batches(batch_size=batch_rows):
+        cols = {name: batch.column(name).to_pylist() for name in batch.schema.names}
+        for i in range(batch.num_rows):
+            row = {name: (cols[name][i] if name in names else None) for name in LABEL_FIELDS}
+            blob = row["depth"]
+            if blob is not None:
+                try:
+                    row["depth"] = encode_depth(decode_depth(blob, source), target)
+                except CodecError as exc:
+                    where = f"scene {row['scene']} frame {row['frame_index']} {row['camera']}"
+                    raise LabelgenError(
+                        f"{path}: depth of {where} does not decode ({exc}); rebuild the scene"
+                    ) from None
+            yield row
+
+
+def _refresh_record(out: Path, rec: dict[str, Any], path: Path) -> None:
+    """Point the record's shard entry at the file as it is now (a shard already transcoded by an
+    interrupted run whose record was not rewritten)."""
+    st = os.stat(path)
+    rec["shard"] = {
+        **rec["shard"],
+        "bytes": st.st_size,
+        "sha256": file_sha256(path),
+        "mtime_ns": st.st_mtime_ns,
+    }
+    write_record(out, rec)
+
+
+def transcode_build(out: Path, depth_codec: str) -> str:
+    """Re-encode the ``depth`` blobs of every built scene of ``out`` in ``depth_codec`` (no model);
+    returns a one-line summary. See the module docstring."""
+    out = Path(out)
+    target = check_codec(depth_codec)
+    clean_stale_temporaries(out / "shards")
+    clean_stale_temporaries(out / "records")
+    done = already = 0
+    sources: set[str] = set()
+    for rec in list(iter_records(out)):
+        if rec.get("status") != "built" or not rec.get("shard"):
+            continue
+        path = out / rec["shard"]["path"]
+        meta = read_shard_info(path).meta
+        source = shard_codecs(meta)["depth"]
+        if source == target:
+            if not file_matches(out, rec["shard"]):
+                _refresh_record(out, rec, path)
+            already += 1
+            continue
+        new_meta = copy.deepcopy({k: v for k, v in meta.items() if k not in _WRITER_KEYS})
+        output = (new_meta.get("config") or {}).get("output")
+        if isinstance(output, dict):
+            output["depth_codec"] = target
+        new_meta["transcoded_from"] = {"depth": source}
+        rows_per_group = ((meta.get("config") or {}).get("output") or {}).get("row_group_rows", 24)
+        codecs = {**shard_codecs(meta), "depth": target}
+        written = write_shard(
+            path,
+            _transcoded_rows(path, target, source, max(1, rows_per_group)),
+            new_meta,
+            row_group_rows=max(1, rows_per_group),
+            codecs=codecs,
+        )
+        rec["shard"] = {**rec["shard"], **written.record(out)}
+        write_record(out, rec)
+        sources.add(source)
+        done += 1
+    write_manifest(out, build_manifest(out))
+    if not done:
+        return f"{out}: every scene's depth is already in {target} ({already} scenes); nothing to transcode"
+    return (
+        f"transcoded the depth of {done} scenes from {', '.join(sorted(sources))} to {target} "
+        f"({already} already in {target}; no model run, label and verdict hashes unchanged)"
     )
