@@ -9,6 +9,10 @@ Public:
 * :func:`scale_only` -- ``min_s sum_i w_i |s d_i - l_i|`` (exact weighted median).
 * :func:`least_squares` -- ``min_{s,t} sum_i w_i (s d_i + t - l_i)^2`` (closed form).
 * :func:`roe_objective` -- the (optionally truncated) objective at a given ``(s, t)``.
+* :func:`roe_robust` -- labelgen's default: truncated ROE at ``tau = ROBUST_TAU`` solved by a cheap
+  seeded global search (plain ROE and lines through sampled point pairs) and a majorise-minimise
+  descent; resists model-depth outliers (leverage points) that make plain ROE collapse.
+* :func:`fit` -- one entry point for every method of ``[align] method`` (:data:`METHODS`).
 
 ``d`` is the model depth and ``l`` the LiDAR depth at the same pixels (1-D arrays, the caller selects
 the pixels; float32 is accepted, everything is computed in float64).
@@ -37,7 +41,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["AlignResult", "roe", "scale_only", "least_squares", "roe_objective"]
+__all__ = [
+    "AlignResult",
+    "METHODS",
+    "ROBUST_TAU",
+    "ROBUST_PAIRS",
+    "fit",
+    "roe",
+    "roe_robust",
+    "scale_only",
+    "least_squares",
+    "roe_objective",
+]
 
 # Above this many points the truncated variant switches from the exact O(N^2 log N) all-anchor sweep
 # to the certified branch and bound documented in :func:`roe` (module-level so tests can lower it).
@@ -59,6 +74,17 @@ _WMEDIAN_SORT_MAX = 4096
 # Relative tolerances for "this residual is zero" and "this directional derivative is < 0"; they
 # only absorb float64 rounding (inputs are depths of order 1-1000 m).
 _ZERO_REL = 1e-11
+# roe_robust: the bound on the relative residual w |s d + t - l| beyond which a point costs a constant
+# (1.0 = off by more than 100 %: gross outliers only; chosen in bench/bench_align_robust.py: 0.2 and 0.5
+# let the fit trade structural model errors for inliers, 1.0 keeps plain ROE's fit on them and still
+# resists far-depth outliers), the number of seeded point pairs whose lines are candidate starts, their seed.
+ROBUST_TAU = 1.0
+ROBUST_PAIRS = 64
+ROBUST_SEED = 0
+# The majorise-minimise descent of roe_robust takes at most this many steps.
+ROBUST_MAX_STEPS = 20
+# What `[align] method` may name, the default first.
+METHODS = ("roe_robust", "roe", "scale_only", "least_squares")
 _DESCENT_REL = 1e-12
 _EPS = float(np.finfo(np.float64).eps)
 
@@ -798,3 +824,146 @@ def least_squares(
     s = float(np.sum(w * dc * (l - lm))) / var
     t = lm - s * dm
     return _finish(s, t, d, l, w, None)
+
+
+def _pair_lines(d: np.ndarray, l: np.ndarray, pairs: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Lines ``(s, t)`` with ``s > 0`` through ``pairs`` seeded random point pairs (a function of ``N`` only)."""
+    n = d.size
+    rng = np.random.default_rng(seed)
+    i = rng.integers(0, n, pairs)
+    j = rng.integers(0, n, pairs)
+    dd = d[j] - d[i]
+    ok = dd != 0
+    s = np.divide(l[j] - l[i], dd, out=np.zeros_like(dd), where=ok)
+    keep = ok & (s > 0) & np.isfinite(s)
+    s = s[keep]
+    return s, l[i][keep] - s * d[i][keep]
+
+
+def _trunc_objectives(
+    s: np.ndarray, t: np.ndarray, d: np.ndarray, l: np.ndarray, w: np.ndarray, tau: float
+) -> np.ndarray:
+    """``T(s_k, t_k)`` for many lines at once (chunked so memory stays ~ 4 MB)."""
+    out = np.empty(s.size)
+    chunk = max(1, 500_000 // max(d.size, 1))
+    for c0 in range(0, s.size, chunk):
+        sk, tk = s[c0 : c0 + chunk, None], t[c0 : c0 + chunk, None]
+        e = w[None, :] * np.abs(sk * d[None, :] + tk - l[None, :])
+        np.minimum(e, tau, out=e)
+        out[c0 : c0 + sk.shape[0]] = e.sum(axis=1)
+    return out
+
+
+def _mm_descent(
+    d: np.ndarray, l: np.ndarray, w: np.ndarray, tau: float, s: float, t: float, f: float, min_points: int
+) -> tuple[float, float]:
+    """Majorise-minimise for ``T`` from ``(s, t)`` (value ``f``): exact plain ROE on the inliers
+    ``w |r| < tau`` lowers ``T`` (``G_S >= T``, equal at the current line); stops when the inlier set
+    repeats, ``T`` stops falling, or fewer than ``min_points`` (or constant model depths) remain."""
+    seen: set[bytes] = set()
+    for _ in range(ROBUST_MAX_STEPS):
+        inl = w * np.abs(s * d + t - l) < tau
+        key = np.packbits(inl).tobytes()
+        if key in seen or np.count_nonzero(inl) < max(2, min_points):
+            break
+        seen.add(key)
+        di = d[inl]
+        if np.all(di == di[0]):
+            break
+        s1, t1, _ = _roe_plain(di, l[inl], w[inl])
+        f1 = _objective(s1, t1, d, l, w, tau)
+        if not f1 < f * (1.0 - 1e-14):
+            break
+        f, s, t = f1, s1, t1
+    return s, t
+
+
+def roe_robust(
+    model_depth: np.ndarray,
+    lidar_depth: np.ndarray,
+    weights: np.ndarray | None = None,
+    tau: float = ROBUST_TAU,
+    min_points: int = 2,
+    pairs: int = ROBUST_PAIRS,
+) -> AlignResult:
+    """Scale + shift that resists gross model-depth outliers: truncated ROE at ``tau``, solved cheaply.
+
+    Objective: ``T(s, t) = sum_i min(tau, w_i |s d_i + t - l_i|)`` (``w = 1 / l`` by default, so ``tau`` bounds
+    the relative residual; ``ROBUST_TAU = 1.0``), the same as :func:`roe` with ``trunc=tau``. Why: plain
+    ROE is robust to wrong LiDAR depths but not to wrong *model* depths far out in ``d`` (leverage
+    points): 5 % of the pixels with model depth > 100 m pull the weighted-L1 optimum to a flat plane
+    (scale ~0.01). Each such point costs at most ``tau`` here, so the fit follows the other 95 %.
+    ``tau = 1`` caps only points off by more than 100 %: below it the objective is plain ROE's, so a
+    structural model error (a region wrong by 20-80 %) is not traded for inliers and still shows in the
+    depth metrics, as with plain ROE (smaller ``tau`` let the fit chase the largest consistent subset:
+    measured in ``bench/bench_align_robust.py``). Up to ~30 % far-depth outliers are resisted; with
+    more, the flat plane is the optimum of ``T`` too (and ``alignment_collapse`` rejects it).
+
+    Solver (deterministic, not certified; :func:`roe` with ``trunc`` is the certified one):
+
+    1. candidates: the exact plain ROE optimum and the lines through ``pairs`` (64) seeded random
+       point pairs (seed fixed: the pairs depend only on N); the one with the lowest ``T`` starts. (A
+       collapsed plain fit can have every residual below ``tau`` and still a much larger ``T`` than the
+       right line, so the search always runs: 64 x N residuals, ~1 ms at N = 5k.)
+    2. majorise-minimise descent: exact plain ROE on the current inliers ``w |r| < tau`` lowers ``T``
+       (``sum_S w |r| + tau |not S| >= T`` with equality at the current line), until the inlier set
+       repeats or ``T`` stops falling (at most ``ROBUST_MAX_STEPS``). When the plain optimum starts
+       and no point lies beyond ``tau`` it is a fixed point: the common case costs one plain solve.
+
+    With 95 % inliers a random pair is two inliers with probability 0.9, so a start in the right basin
+    is all but certain (with 50 %: 0.25 per pair, 1 - 1e-8 over 64). Measured
+    (``bench/bench_align_robust.py``): equal to the certified truncated optimum on the constructed
+    outlier cases; on clean images it returns plain ROE's optimum at the cost of one plain solve and
+    64 x N residuals.
+
+    ``residual`` is the mean truncated residual ``T / points`` (as for :func:`roe` with ``trunc``);
+    ``gap`` is ``None`` (no certificate). Degenerate input as for :func:`roe`; an optimum with
+    ``s <= 0`` is degenerate.
+    """
+    try:
+        d, l, w = _prepare(model_depth, lidar_depth, weights, min_points, need_affine=True)
+    except _Degenerate as e:
+        return _degenerate(e.reason, e.points)
+    tau = float(tau)
+    if not (np.isfinite(tau) and tau > 0):
+        raise ValueError(f"roe_robust: tau must be a positive finite number, got {tau!r}")
+    s, t, _ = _roe_plain(d, l, w)
+    e = w * np.abs(s * d + t - l)
+    f = float(np.sum(np.minimum(e, tau)))
+    start_is_plain = True
+    ps, pt = _pair_lines(d, l, int(pairs), ROBUST_SEED)
+    if ps.size:
+        vals = _trunc_objectives(ps, pt, d, l, w, tau)
+        k = int(np.argmin(vals))
+        if vals[k] < f:
+            f, s, t, start_is_plain = float(vals[k]), float(ps[k]), float(pt[k]), False
+    if start_is_plain and not np.any(e >= tau):
+        # plain ROE with every point within tau is a fixed point of the descent below: done
+        return _finish(s, t, d, l, w, tau)
+    s, t = _mm_descent(d, l, w, tau, s, t, f, min_points)
+    return _finish(s, t, d, l, w, tau)
+
+
+def fit(
+    model_depth: np.ndarray,
+    lidar_depth: np.ndarray,
+    method: str = "roe_robust",
+    trunc: float | None = None,
+    min_points: int = 2,
+) -> AlignResult:
+    """The alignment ``[align] method`` names, on the given points (what the pipeline, the per-image
+    split fits of :mod:`labelgen.filters.metrics` and ``labelgen upgrade`` all call).
+
+    * ``roe_robust`` (default): :func:`roe_robust` with ``tau = trunc`` (``None``/0: ``ROBUST_TAU``);
+    * ``roe``: :func:`roe` (DVGT's plain ROE; ``trunc`` > 0: the certified truncated variant);
+    * ``scale_only``: :func:`scale_only`; ``least_squares``: :func:`least_squares`.
+    """
+    if method == "roe_robust":
+        return roe_robust(model_depth, lidar_depth, tau=trunc or ROBUST_TAU, min_points=min_points)
+    if method == "roe":
+        return roe(model_depth, lidar_depth, trunc=trunc or None, min_points=min_points)
+    if method == "scale_only":
+        return scale_only(model_depth, lidar_depth)
+    if method == "least_squares":
+        return least_squares(model_depth, lidar_depth)
+    raise ValueError(f"align: unknown method {method!r}; methods: {', '.join(METHODS)}")

@@ -59,6 +59,13 @@ __all__ = [
     "ATTRIBUTION_KEYS",
     "PAIRS",
     "DEFAULT_TABLE",
+    "SCALE_BOUNDS",
+    "SCALE_BOUNDS_MODES",
+    "DEFAULT_SCALE_BOUNDS",
+    "ABSOLUTE_KEYS",
+    "RELATIVE_KEYS",
+    "SETTING_KEYS",
+    "check_setting",
     "ConfigError",
     "packaged_defaults",
     "register_datasets",
@@ -144,6 +151,22 @@ THRESHOLDS: tuple[ThresholdKey, ...] = (
         "mean of std(u) and std(v) of the LiDAR pixel centres",
     ),
     ThresholdKey(
+        "scale_spread_max", "scale_spread", "max", "reject", "ratio", 0.0, INF,
+        "std / median of the fit's scale over seeded random halves of the fit pixels (unit-free)",
+    ),
+    ThresholdKey(
+        "shift_rel_min", "shift_rel", "min", "reject", "ratio", -INF, INF,
+        "shift / median LiDAR depth of the fit pixels (unit-free)",
+    ),
+    ThresholdKey(
+        "shift_rel_max", "shift_rel", "max", "reject", "ratio", -INF, INF,
+        "shift / median LiDAR depth of the fit pixels (unit-free)",
+    ),
+    ThresholdKey(
+        "structure_ratio_min", "structure_ratio", "min", "reject", "ratio", 0.0, INF,
+        "IQR of the aligned depth / IQR of the LiDAR depth over the fit pixels (unit-free)",
+    ),
+    ThresholdKey(
         "exposure_max", "exposure", "max", "attribution", "share 0..1", 0.0, 1.0,
         "share of grey values <= 5 or >= 250; above the key: 'bad exposure' (never rejects)",
     ),
@@ -157,8 +180,25 @@ REJECT_KEYS: tuple[str, ...] = tuple(t.name for t in THRESHOLDS if t.role == "re
 ATTRIBUTION_KEYS: tuple[str, ...] = tuple(t.name for t in THRESHOLDS if t.role == "attribution")
 THRESHOLD_KEYS: tuple[str, ...] = REJECT_KEYS + ATTRIBUTION_KEYS
 # (lower, upper) keys of one two-sided metric: lower must not exceed upper.
-PAIRS: tuple[tuple[str, str], ...] = (("scale_min", "scale_max"), ("shift_min", "shift_max"))
+PAIRS: tuple[tuple[str, str], ...] = (
+    ("scale_min", "scale_max"),
+    ("shift_min", "shift_max"),
+    ("shift_rel_min", "shift_rel_max"),
+)
 DEFAULT_TABLE = "default"
+
+# The one string setting of [filter]: which alignment bounds are in force.
+# "relative" (default): the unit-free per-image checks (scale_spread_max, shift_rel_min/max) with their
+#   packaged values; DVGT's absolute scale/shift keys default to off (+-inf).
+# "absolute": DVGT's absolute scale/shift bounds with their packaged per-dataset values; the relative
+#   keys default to off. They assume a model whose raw output is metric (MoGe-2).
+# A key the user sets explicitly applies in either mode; the mode only picks the defaults.
+SCALE_BOUNDS = "scale_bounds"
+SCALE_BOUNDS_MODES: tuple[str, ...] = ("relative", "absolute")
+DEFAULT_SCALE_BOUNDS = "relative"
+ABSOLUTE_KEYS: tuple[str, ...] = ("scale_min", "scale_max", "shift_min", "shift_max")
+RELATIVE_KEYS: tuple[str, ...] = ("scale_spread_max", "shift_rel_min", "shift_rel_max")
+SETTING_KEYS: tuple[str, ...] = (SCALE_BOUNDS,)
 
 _registered: set[str] = set()
 
@@ -171,7 +211,9 @@ def check_value(key: str, value: Any, where: str | None = None) -> float:
     name = where or f"filter.{key}"
     spec = THRESHOLD_SPECS.get(key)
     if spec is None:
-        raise ConfigError(f"unknown filter key {name!r}; known keys: {', '.join(THRESHOLD_KEYS)}")
+        raise ConfigError(
+            f"unknown filter key {name!r}; known keys: {', '.join(THRESHOLD_KEYS)} (and the setting {SCALE_BOUNDS})"
+        )
     # bool is an int in Python; `true` is not a threshold.
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"filter key {name!r} must be a number, not {value!r}")
@@ -191,6 +233,25 @@ def check_value(key: str, value: Any, where: str | None = None) -> float:
             f"({spec.metric}, {spec.unit}); {_disable_text(spec)}"
         )
     return v
+
+
+def check_setting(key: str, value: Any, where: str | None = None) -> str:
+    """``value`` if it is a valid value of the string setting ``key`` (``scale_bounds``); else
+    :class:`ConfigError` naming the key and the accepted values."""
+    name = where or f"filter.{key}"
+    if key != SCALE_BOUNDS:
+        raise ConfigError(f"unknown filter setting {name!r}; settings: {', '.join(SETTING_KEYS)}")
+    if not isinstance(value, str) or value not in SCALE_BOUNDS_MODES:
+        raise ConfigError(
+            f"filter key {name!r} must be one of {', '.join(repr(m) for m in SCALE_BOUNDS_MODES)}, not {value!r} "
+            "(relative: unit-free per-image alignment checks; absolute: DVGT's absolute scale/shift bounds)"
+        )
+    return value
+
+
+def _inactive_keys(mode: str) -> tuple[str, ...]:
+    """The keys a ``scale_bounds`` mode switches off by default."""
+    return ABSOLUTE_KEYS if mode == "relative" else RELATIVE_KEYS
 
 
 def _disable_text(spec: ThresholdKey) -> str:
@@ -228,14 +289,24 @@ def known_datasets(extra: Iterable[str] = ()) -> list[str]:
 
 
 def _check_table(prefix: str, table: Mapping[str, Any]) -> dict[str, float]:
-    return {key: check_value(key, value, f"{prefix}.{key}") for key, value in table.items()}
+    return {key: check_value(key, value, f"{prefix}.{key}") for key, value in table.items() if key not in SETTING_KEYS}
+
+
+def _mode(prefix: str, table: Mapping[str, Any]) -> str | None:
+    return (
+        check_setting(SCALE_BOUNDS, table[SCALE_BOUNDS], f"{prefix}.{SCALE_BOUNDS}") if SCALE_BOUNDS in table else None
+    )
 
 
 def normalise_filter_config(d: Mapping[str, Any] | None, datasets: Iterable[str] = ()) -> dict[str, dict[str, float]]:
     """Merge the packaged per-dataset defaults with a user's ``[filter]`` table and validate.
 
     Returns ``{dataset: {threshold key: float}}`` for every known dataset (packaged, registered,
-    ``datasets``) and ``default``. Raises :class:`ConfigError` naming the key for an unknown key or
+    ``datasets``) and ``default``. The string setting ``scale_bounds`` (flat, or per dataset where it
+    wins) picks which alignment bounds default to their packaged values: ``relative`` (default) switches
+    the absolute ``scale_*``/``shift_*`` keys off, ``absolute`` the unit-free ``scale_spread_max``,
+    ``shift_rel_*``; keys set explicitly apply in either mode. The output holds numbers only (the mode is
+    resolved into them), so it is a valid input that gives itself back. Raises :class:`ConfigError` naming the key for an unknown key or
     dataset, a non-numeric or NaN value, a value out of its key's range, or a lower bound above its
     upper bound (see the module docstring).
     """
@@ -254,12 +325,17 @@ def normalise_filter_config(d: Mapping[str, Any] | None, datasets: Iterable[str]
         else:
             flat[key] = value
     flat_checked = _check_table("filter", flat)
+    flat_mode = _mode("filter", flat)
     packaged = _packaged()
     out: dict[str, dict[str, float]] = {}
     for name in known:
         merged = dict(packaged.get(name, packaged[DEFAULT_TABLE]))
         # where each value came from, so an inconsistency names the key the user wrote
         origin = {k: f"filter.{name}.{k} (packaged default)" for k in merged}
+        mode = _mode(f"filter.{name}", tables.get(name, {})) or flat_mode or DEFAULT_SCALE_BOUNDS
+        for k in _inactive_keys(mode):
+            merged[k] = THRESHOLD_SPECS[k].disabled
+            origin[k] = f"filter.{name}.{k} (off with {SCALE_BOUNDS} = {mode!r})"
         merged.update(flat_checked)
         origin.update({k: f"filter.{k}" for k in flat_checked})
         own = _check_table(f"filter.{name}", tables.get(name, {}))

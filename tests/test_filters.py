@@ -133,13 +133,19 @@ def test_sharpness_is_laplacian_variance_at_512_px_and_drops_with_blur():
 # --------------------------------------------------------------------------------------------------
 # rules and patterns, table-driven
 
-NUS = thresholds_for(normalise_filter_config({}), "nuscenes")
+NUS = thresholds_for(normalise_filter_config({}), "nuscenes")  # scale_bounds = "relative" (default)
+NUS_ABS = thresholds_for(normalise_filter_config({"scale_bounds": "absolute"}), "nuscenes")
 GOOD = {
     "overlap": 99.5,
     "abs_rel": 0.05,
+    "abs_rel_holdout": 0.051,
     "delta1": 0.97,
+    "delta1_holdout": 0.969,
     "lidar_points": 5000,
     "uv_spread": 110.0,
+    "scale_spread": 0.002,
+    "shift_rel": 0.01,
+    "structure_ratio": 0.98,
     "exposure": 0.02,
     "sharpness": 800.0,
     "scale": 1.0,
@@ -164,10 +170,33 @@ RULE_TABLE = [
     ("bad abs_rel, blurred -> d", {"abs_rel": 0.5, **BLURRED}, ["high_abs_rel"], ["d"]),
     ("bad delta1, blurred -> d", {"delta1": 0.3, **BLURRED}, ["low_delta1"], ["d"]),
     ("blur alone rejects nothing", BLURRED, [], []),
-    ("scale below -> e", {"scale": 0.5}, ["scale_out_of_bounds"], ["e"]),
-    ("scale above -> e", {"scale": 1.4}, ["scale_out_of_bounds"], ["e"]),
-    ("shift below -> e", {"shift": -4.0}, ["shift_out_of_bounds"], ["e"]),
-    ("shift above -> e", {"shift": 3.5}, ["shift_out_of_bounds"], ["e"]),
+    ("absolute mode: scale below -> e", {"scale": 0.5}, ["scale_out_of_bounds"], ["e"]),
+    ("absolute mode: scale above -> e", {"scale": 1.4}, ["scale_out_of_bounds"], ["e"]),
+    ("absolute mode: shift below -> e", {"shift": -4.0}, ["shift_out_of_bounds"], ["e"]),
+    ("absolute mode: shift above -> e", {"shift": 3.5}, ["shift_out_of_bounds"], ["e"]),
+    ("a disparity model's scale 5.3 is not judged by default", {"scale": 5.3, "shift": 0.2}, [], []),
+    ("ill-conditioned fit -> e", {"scale_spread": 0.5}, ["ill_conditioned_fit"], ["e"]),
+    ("shift large for the scene's depths -> e", {"shift_rel": 0.9}, ["shift_rel_out_of_bounds"], ["e"]),
+    ("shift very negative for the scene's depths -> e", {"shift_rel": -0.9}, ["shift_rel_out_of_bounds"], ["e"]),
+    (
+        "collapse: a flat fit -> collapse, never c (its depth rules measure the alignment)",
+        {"structure_ratio": 0.01, "abs_rel": 0.57, "delta1": 0.2},
+        ["high_abs_rel", "low_delta1", "alignment_collapse"],
+        ["collapse"],
+    ),
+    (
+        "collapse on a blurred, clipped image: still neither b nor d",
+        {"structure_ratio": 0.05, "abs_rel": 0.6, **BAD_EXPOSURE},
+        ["high_abs_rel", "alignment_collapse"],
+        ["collapse"],
+    ),
+    (
+        "collapse with low overlap: (a) stands (the mask is not the alignment's)",
+        {"structure_ratio": 0.05, "overlap": 80.0},
+        ["low_overlap", "alignment_collapse"],
+        ["a", "collapse"],
+    ),
+    ("no model mask: overlap is null, low_overlap not applicable", {"overlap": None}, [], []),
     ("few points -> e", {"lidar_points": 100}, ["few_lidar_points"], ["e"]),
     ("low spread -> e", {"uv_spread": 20.0}, ["low_uv_spread"], ["e"]),
     (
@@ -190,13 +219,23 @@ RULE_TABLE = [
         [],
     ),
     (
+        "exactly at the relative thresholds passes",
+        {
+            "scale_spread": NUS["scale_spread_max"],
+            "shift_rel": NUS["shift_rel_min"],
+            "structure_ratio": NUS["structure_ratio_min"],
+        },
+        [],
+        [],
+    ),
+    (
         "sparse patch: few points and low spread -> e only",
         {"lidar_points": 200, "uv_spread": 15.0},
         ["few_lidar_points", "low_uv_spread"],
         ["e"],
     ),
     (
-        "two patterns at once: low overlap (a) and bad scale (e)",
+        "absolute mode: two patterns at once: low overlap (a) and bad scale (e)",
         {"overlap": 60.0, "scale": 1.6},
         ["low_overlap", "scale_out_of_bounds"],
         ["a", "e"],
@@ -213,20 +252,45 @@ RULE_TABLE = [
 @pytest.mark.parametrize("case,changes,rules,patterns", RULE_TABLE, ids=[r[0] for r in RULE_TABLE])
 def test_each_rule_and_pattern_mapping_on_constructed_rows(case, changes, rules, patterns):
     row = {**GOOD, **changes}
-    v = verdict_row(row, NUS)
+    v = verdict_row(row, NUS_ABS if case.startswith("absolute mode") else NUS)
     assert v["reasons"] == rules
     assert v["patterns"] == patterns
     assert v["accepted"] == (not rules)
 
 
 def test_vectorised_evaluation_equals_row_by_row():
-    rows = [{**GOOD, **ch} for _, ch, _, _ in RULE_TABLE]
-    cols = {k: [r[k] for r in rows] for k in GOOD}
-    v = evaluate(cols, NUS)
-    for i, (_, _, rules, patterns) in enumerate(RULE_TABLE):
-        assert v.reasons(i) == rules and v.pattern_list(i) == patterns
-    assert list(v.accepted) == [not r[2] for r in RULE_TABLE]
-    assert set(v.rule_counts()) == set(RULES)
+    for thresholds, absolute in ((NUS, False), (NUS_ABS, True)):
+        table = [r for r in RULE_TABLE if r[0].startswith("absolute mode") == absolute]
+        rows = [{**GOOD, **ch} for _, ch, _, _ in table]
+        cols = {k: [r[k] for r in rows] for k in GOOD}
+        v = evaluate(cols, thresholds)
+        for i, (_, _, rules, patterns) in enumerate(table):
+            assert v.reasons(i) == rules and v.pattern_list(i) == patterns
+        assert list(v.accepted) == [not r[2] for r in table]
+        assert set(v.rule_counts()) == set(RULES)
+
+
+def test_the_absolute_rules_are_off_by_default_and_the_relative_ones_off_in_absolute_mode():
+    from labelgen.thresholds import ABSOLUTE_KEYS, RELATIVE_KEYS
+
+    assert all(math.isinf(NUS[k]) for k in ABSOLUTE_KEYS)
+    assert all(math.isinf(NUS_ABS[k]) for k in RELATIVE_KEYS)
+    assert (NUS_ABS["scale_min"], NUS_ABS["scale_max"], NUS_ABS["shift_min"], NUS_ABS["shift_max"]) == (
+        0.7,
+        1.3,
+        -3.56,
+        3.28,
+    )
+    assert NUS["structure_ratio_min"] == NUS_ABS["structure_ratio_min"] > 0  # unit-free: on in both modes
+    # per dataset wins over flat; explicit keys apply in either mode
+    cfg = normalise_filter_config({"scale_bounds": "absolute", "kitti": {"scale_bounds": "relative", "scale_min": 0.1}})
+    assert cfg["nuscenes"]["scale_min"] == 0.7 and cfg["kitti"]["scale_min"] == 0.1
+    assert cfg["kitti"]["scale_max"] == math.inf and cfg["kitti"]["scale_spread_max"] == NUS["scale_spread_max"]
+    assert normalise_filter_config(cfg) == cfg  # the mode is resolved into numbers: idempotent
+    with pytest.raises(ConfigError, match=r"filter\.scale_bounds.*'relative', 'absolute'"):
+        normalise_filter_config({"scale_bounds": "metric"})
+    with pytest.raises(ConfigError, match=r"filter\.ddad\.scale_bounds"):
+        config_from_dict({"filter": {"ddad": {"scale_bounds": 1}}})
 
 
 # --------------------------------------------------------------------------------------------------
@@ -248,6 +312,9 @@ def test_rule_table_ids_metrics_and_keys():
         "few_lidar_points",
         "low_uv_spread",
         "degenerate_alignment",
+        "ill_conditioned_fit",
+        "shift_rel_out_of_bounds",
+        "alignment_collapse",
     )
     assert RULE_INPUTS == (*METRIC_NAMES, "scale", "shift", "degenerate")
     for r in RULES_TABLE + SIGNALS_TABLE:
@@ -274,6 +341,9 @@ def _firing_row(rule) -> dict:
         "few_lidar_points": {"lidar_points": 10},
         "low_uv_spread": {"uv_spread": 5.0},
         "degenerate_alignment": {"degenerate": True},
+        "ill_conditioned_fit": {"scale_spread": 0.9},
+        "shift_rel_out_of_bounds": {"shift_rel": 3.0},
+        "alignment_collapse": {"structure_ratio": 0.01},
     }[rule.id]
     return {**GOOD, **change}
 
@@ -284,7 +354,10 @@ def test_each_rules_patterns_are_those_evaluate_can_give_it():
     for r in RULES_TABLE:
         seen = set()
         for signals in ({}, BAD_EXPOSURE, BLURRED):
-            v = verdict_row({**_firing_row(r), **signals}, NUS)
+            v = verdict_row(
+                {**_firing_row(r), **signals},
+                NUS_ABS if r.id in ("scale_out_of_bounds", "shift_out_of_bounds") else NUS,
+            )
             assert v["reasons"] == [r.id], (r.id, signals, v)
             seen |= set(v["patterns"])
         assert seen == set(r.patterns), (r.id, seen)
@@ -302,7 +375,15 @@ def test_not_applicable_marks_missing_metrics_and_degenerate_bounds():
     assert v.not_applicable.shape == v.fired.shape
     assert v.not_applicable_list(0) == []
     assert v.not_applicable_list(1) == ["high_abs_rel", "low_delta1"]
-    assert v.not_applicable_list(2) == ["high_abs_rel", "low_delta1", "scale_out_of_bounds", "shift_out_of_bounds"]
+    assert v.not_applicable_list(2) == [
+        "high_abs_rel",
+        "low_delta1",
+        "scale_out_of_bounds",
+        "shift_out_of_bounds",
+        "ill_conditioned_fit",
+        "shift_rel_out_of_bounds",
+        "alignment_collapse",
+    ]
     assert v.not_applicable_list(3) == ["low_overlap", "low_uv_spread", "degenerate_alignment"]
     assert not (v.fired & v.not_applicable).any()  # a rule that does not apply never fires
     assert v.reasons(2) == ["degenerate_alignment"]
@@ -334,7 +415,7 @@ DVGT = {
 @pytest.mark.parametrize("dataset", sorted(DVGT))
 def test_packaged_defaults_are_dvgts_published_values(dataset):
     a, d1, (s0, s1), (t0, t1), ov, pts, uv = DVGT[dataset]
-    t = thresholds_for(normalise_filter_config({}), dataset)
+    t = thresholds_for(normalise_filter_config({"scale_bounds": "absolute"}), dataset)
     assert (t["abs_rel_max"], t["delta1_min"], t["scale_min"], t["scale_max"]) == (a, d1, s0, s1)
     assert (t["shift_min"], t["shift_max"], t["overlap_min"], t["lidar_points_min"], t["uv_spread_min"]) == (
         t0,
@@ -365,7 +446,10 @@ def test_user_filter_overrides_all_datasets_then_one():
         ({"abs_rel_mx": 0.2}, "filter.abs_rel_mx"),
         ({"nuscenes": {"overlapmin": 90}}, "filter.nuscenes.overlapmin"),
         ({"nuscene": {"overlap_min": 90}}, "filter.nuscene"),
-        ({"scale_min": 1.5}, "'filter.scale_min'"),  # above the packaged scale_max 1.3
+        ({"scale_bounds": "absolute", "scale_min": 1.5}, "'filter.scale_min'"),  # above the packaged scale_max 1.3
+        ({"shift_rel_min": 0.6}, "'filter.shift_rel_min'"),  # above the packaged shift_rel_max
+        ({"scale_spread_max": -0.1}, "filter.scale_spread_max"),
+        ({"scale_bounds": "absolutely"}, "filter.scale_bounds"),
         ({"waymo": {"shift_min": 5.0, "shift_max": 1.0}}, "filter.waymo.shift_min"),
         ({"abs_rel_max": "0.3"}, "filter.abs_rel_max"),
         ({"kitti": {"delta1_min": True}}, "filter.kitti.delta1_min"),
@@ -392,7 +476,7 @@ def test_load_config_reports_the_file_and_the_key(tmp_path):
     from labelgen.config import load_config
 
     p = tmp_path / "c.toml"
-    p.write_text("[filter.ddad]\nscale_min = 2.0\nscale_max = 1.0\n")
+    p.write_text("[filter.ddad]\nscale_min = 2.0\nscale_max = 1.0\n")  # explicit: judged in either mode
     with pytest.raises(ConfigError, match=r"c\.toml.*filter\.ddad\.scale_min"):
         load_config(p)
     p.write_text("[filter]\nabs_rel_max = inf\n")  # inf disables a bound
@@ -560,7 +644,7 @@ def test_build_manifest_records_the_effective_thresholds(injected_build):
     base, _, _ = injected_build
     manifest = json.loads((base / "labels" / "manifest.json").read_text())
     assert manifest["thresholds"] == thresholds_for(normalise_filter_config({}), "nuscenes")
-    assert set(manifest["patterns"]) <= set("abcde")
+    assert set(manifest["patterns"]) <= {"a", "b", "c", "d", "e", "collapse"}
     assert manifest["totals"]["rejected"] == sum(manifest["patterns"].values()) - _multi(base)
 
 

@@ -14,8 +14,10 @@ The filter is dataset-agnostic: it sees only the metrics and the thresholds of t
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
+from labelgen import align
 from labelgen.filters.metrics import compute_metrics
 from labelgen.filters.rules import thresholds_for, verdict_row
 
@@ -32,7 +34,23 @@ def judge(pending: Any, output: Any, aligned: Any, result: Any, cfg: Any) -> dic
     Returns the metric columns plus ``accepted``, ``reasons`` and ``patterns``.
     """
 
-    metrics = compute_metrics(pending.image, pending.lidar_depth, output.mask, aligned)
+    align_cfg = getattr(cfg, "align", None)
+    fit = functools.partial(
+        align.fit,
+        method=getattr(align_cfg, "method", "roe_robust"),
+        trunc=getattr(align_cfg, "trunc", 0.0) or None,
+        min_points=getattr(align_cfg, "min_points", 2),
+    )
+    metrics = compute_metrics(
+        pending.image,
+        pending.lidar_depth,
+        output.mask,
+        aligned,
+        model_depth=output.depth,
+        alignment=result,
+        fit=fit,
+        mask_source=getattr(output, "mask_source", "model"),
+    )
     thresholds = thresholds_for(getattr(cfg, "filter", None), pending.row.get("dataset"))
     verdict = verdict_row(
         {**metrics, "scale": result.scale, "shift": result.shift, "degenerate": bool(result.degenerate)},

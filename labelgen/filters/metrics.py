@@ -1,14 +1,17 @@
 """Per-image label-quality metrics, computed on the LiDAR pixels after projection and z-buffering.
 
 Public: :data:`REFERENCE_WIDTH`, :data:`EXPOSURE_LOW`, :data:`EXPOSURE_HIGH`, :data:`METRIC_NAMES`,
-:func:`overlap`, :func:`depth_errors`, :func:`uv_spread`, :func:`exposure`, :func:`sharpness`,
-:func:`grey`, :func:`compute_metrics`.
+:data:`SPLITS`, :data:`SPLIT_SEED`, :data:`SPREAD_DEGENERATE`, :data:`FIT_METRICS`, :func:`overlap`,
+:func:`depth_errors`, :func:`uv_spread`, :func:`exposure`, :func:`sharpness`, :func:`grey`,
+:func:`split_halves`, :func:`fit_metrics`, :func:`fit_pixels`, :func:`compute_metrics`.
 
 Definitions (the "LiDAR pixels" are the pixels with ``lidar_depth > 0``; one per pixel after the
 z-buffer, so counts are pixels, not raw returns):
 
 * ``overlap`` -- 100 * (LiDAR pixels where the model mask is valid) / (LiDAR pixels), in percent as
-  DVGT reports it ("valid point overlap"); ``None`` when there is no LiDAR pixel.
+  DVGT reports it ("valid point overlap"); ``None`` when there is no LiDAR pixel, or when the model
+  outputs no mask (``mask_source = "none"``: a mask derived from positive depth says nothing about
+  sky or void, so the overlap rule cannot measure).
 * ``abs_rel`` -- mean of ``|a - l| / l`` and ``delta1`` -- share (0..1) of ``max(a/l, l/a) < 1.25``,
   both over the LiDAR pixels where the aligned depth ``a`` is valid (``a > 0``); ``None`` when the
   alignment is degenerate or no such pixel exists.
@@ -17,6 +20,26 @@ z-buffer, so counts are pixels, not raw returns):
   (population std), multiplied by ``REFERENCE_WIDTH / W`` so the same threshold works at every
   resolution (DVGT measures at 512 px width); ``None`` when there is no LiDAR pixel.
 * ``scale``, ``shift`` -- from the alignment (not recomputed here).
+
+Unit-free checks of the fit, measured on the image's own *fit pixels* (LiDAR pixels where the model
+mask is valid and the model depth finite: what the alignment used; ``d`` model depth, ``l`` LiDAR
+depth there), all ``None`` for a degenerate alignment or fewer than 4 fit pixels. They do not change
+when the model's output is multiplied by a constant (a disparity export inverted by labelgen, other
+units), because they compare the fit with itself or with LiDAR, never with a fixed scale:
+
+* ``scale_spread`` -- the fit repeated on ``SPLITS`` (8) seeded random halves of the fit pixels
+  (:func:`split_halves`: half ``k`` is the first ``N // 2`` of ``default_rng(SPLIT_SEED + k).permutation(N)``),
+  ``std(scales) / median(scales)`` (population std). ``SPREAD_DEGENERATE`` (1.0) when a half's fit is
+  degenerate (the image does not determine its scale from half its LiDAR).
+* ``shift_rel`` -- ``shift / median(l)``: the shift is in metres of the aligned output, so it does
+  not depend on the model's units; relative to the scene's depths it is comparable across scenes.
+* ``structure_ratio`` -- ``IQR(s d + t) / IQR(l)`` (numpy linear percentiles 25, 75): about 1 for
+  a fit that follows the LiDAR, far below 1 when the fit collapsed to a flat plane; ``None`` when
+  ``IQR(l) = 0``.
+* ``abs_rel_holdout``, ``delta1_holdout`` -- honest accuracy: each half's fit scored on the other
+  half (``abs_rel`` / ``delta1`` over its pixels with ``s d + t > 0``), mean over the halves whose fit
+  is not degenerate. The in-sample ``abs_rel`` / ``delta1`` score the fit on the pixels it was fit
+  on, so an over-fitted or outlier-driven fit looks better there than it is.
 * ``exposure`` -- share (0..1) of image pixels whose grey value (OpenCV BT.601 RGB->grey, uint8)
   is ``<= EXPOSURE_LOW`` (5, crushed black) or ``>= EXPOSURE_HIGH`` (250, blown out).
 * ``sharpness`` -- variance of the 3x3 Laplacian (``cv2.Laplacian``, ksize=1, float64) of the grey
@@ -29,6 +52,7 @@ All functions are vectorised over pixels.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import cv2
@@ -48,12 +72,27 @@ __all__ = [
     "exposure",
     "sharpness",
     "grey",
+    "SPLITS",
+    "SPLIT_SEED",
+    "SPREAD_DEGENERATE",
+    "FIT_METRICS",
+    "split_halves",
+    "fit_metrics",
+    "fit_pixels",
     "compute_metrics",
 ]
 
 REFERENCE_WIDTH = 512
 EXPOSURE_LOW = 5
 EXPOSURE_HIGH = 250
+SPLITS = 8
+SPLIT_SEED = 0
+SPREAD_DEGENERATE = 1.0
+# The metrics fit_metrics computes (None where undefined).
+FIT_METRICS = ("scale_spread", "shift_rel", "structure_ratio", "abs_rel_holdout", "delta1_holdout")
+_MIN_FIT_PIXELS = 4
+
+FitFn = Callable[[np.ndarray, np.ndarray], Any]
 
 
 def overlap(mask: np.ndarray, lidar_depth: np.ndarray | SparseDepth) -> float | None:
@@ -151,23 +190,111 @@ def sharpness(image: np.ndarray, reference_width: int = REFERENCE_WIDTH) -> floa
     return float(lap.var())
 
 
+def split_halves(n: int, splits: int = SPLITS) -> list[np.ndarray]:
+    """The ``splits`` seeded random halves of ``n`` points (indices; half ``k`` is the first ``n // 2``
+    of ``default_rng(SPLIT_SEED + k).permutation(n)``): a function of ``n`` only."""
+    return [np.random.default_rng(SPLIT_SEED + k).permutation(n)[: n // 2] for k in range(splits)]
+
+
+def _errors(a: np.ndarray, lid: np.ndarray) -> tuple[float | None, float | None]:
+    sel = (a > 0) & np.isfinite(a)
+    if not np.any(sel):
+        return None, None
+    a, lid = a[sel], lid[sel]
+    return float(np.mean(np.abs(a - lid) / lid)), float(np.mean(np.maximum(a / lid, lid / a) < 1.25))
+
+
+def fit_metrics(
+    model_depth: np.ndarray, lidar_depth: np.ndarray, alignment: Any, fit: FitFn, splits: int = SPLITS
+) -> dict[str, float | None]:
+    """The unit-free fit checks of one image (:data:`FIT_METRICS`, see the module docstring).
+
+    ``model_depth``, ``lidar_depth``: 1-D, at the fit pixels in row-major order (what the alignment
+    used); ``alignment``: its :class:`~labelgen.align.AlignResult` on all of them; ``fit(d, l)``: the
+    same alignment method, called on each half."""
+    out: dict[str, float | None] = dict.fromkeys(FIT_METRICS)
+    d = np.asarray(model_depth, dtype=np.float64)
+    lid = np.asarray(lidar_depth, dtype=np.float64)
+    n = d.size
+    if alignment is None or alignment.degenerate or n < _MIN_FIT_PIXELS:
+        return out
+    s, t = float(alignment.scale), float(alignment.shift)
+    out["shift_rel"] = t / float(np.median(lid))
+    q_l = np.percentile(lid, [25.0, 75.0])
+    if q_l[1] > q_l[0]:
+        q_a = np.percentile(s * d + t, [25.0, 75.0])
+        out["structure_ratio"] = float((q_a[1] - q_a[0]) / (q_l[1] - q_l[0]))
+    scales, abs_rels, delta1s, degenerate = [], [], [], False
+    for half in split_halves(n, splits):
+        rest = np.ones(n, bool)
+        rest[half] = False
+        res = fit(d[half], lid[half])
+        if res.degenerate:
+            degenerate = True
+            continue
+        scales.append(float(res.scale))
+        a_rel, d1 = _errors(res.scale * d[rest] + res.shift, lid[rest])
+        if a_rel is not None:
+            abs_rels.append(a_rel)
+            delta1s.append(d1)
+    if degenerate or not scales:
+        out["scale_spread"] = SPREAD_DEGENERATE
+    else:
+        out["scale_spread"] = float(np.std(scales) / np.median(scales))
+    if abs_rels:
+        out["abs_rel_holdout"] = float(np.mean(abs_rels))
+        out["delta1_holdout"] = float(np.mean(delta1s))
+    return out
+
+
+def fit_pixels(
+    model_depth: np.ndarray, mask: np.ndarray, lidar: SparseDepth | np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(d, l)`` at the fit pixels: the LiDAR pixels where ``mask`` is valid and the model depth finite,
+    in row-major order (the selection :func:`labelgen.pipeline.align_depth` fits on)."""
+    if not isinstance(lidar, SparseDepth):
+        lidar = SparseDepth.from_dense(np.asarray(lidar))
+    d_px = lidar.gather(model_depth)
+    keep = lidar.gather(np.asarray(mask, dtype=bool)) & np.isfinite(d_px)
+    return d_px[keep], lidar.depth[keep]
+
+
 def compute_metrics(
-    image: np.ndarray, lidar: SparseDepth | np.ndarray, mask: np.ndarray, aligned: np.ndarray | None
+    image: np.ndarray,
+    lidar: SparseDepth | np.ndarray,
+    mask: np.ndarray,
+    aligned: np.ndarray | None,
+    *,
+    model_depth: np.ndarray | None = None,
+    alignment: Any = None,
+    fit: FitFn | None = None,
+    mask_source: str = "model",
 ) -> dict[str, Any]:
     """All metric columns of one image (see the module docstring); ``None`` where undefined.
 
     ``lidar``: the LiDAR pixels as :class:`~labelgen.geometry.SparseDepth` (the pipeline's form:
     the four LiDAR metrics then read only those pixels) or the dense (H, W) depth image (scanned;
-    the same values)."""
+    the same values). The fit checks (:data:`FIT_METRICS`) need ``model_depth`` (the model's (H, W)
+    depth), ``alignment`` (its result) and ``fit`` (the method, for the halves); without them they are
+    ``None``. ``mask_source = "none"`` (the model has no mask output) makes ``overlap`` ``None``."""
     if not isinstance(lidar, SparseDepth):
         lidar = np.asarray(lidar)
     abs_rel, delta1 = depth_errors(aligned, lidar)
+    fitted: dict[str, Any] = dict.fromkeys(FIT_METRICS)
+    if model_depth is not None and alignment is not None and fit is not None:
+        d, lid = fit_pixels(model_depth, mask, lidar)
+        fitted = fit_metrics(d, lid, alignment, fit)
     return {
-        "overlap": overlap(mask, lidar),
+        "overlap": None if mask_source == "none" else overlap(mask, lidar),
         "abs_rel": abs_rel,
+        "abs_rel_holdout": fitted["abs_rel_holdout"],
         "delta1": delta1,
+        "delta1_holdout": fitted["delta1_holdout"],
         "lidar_points": len(lidar) if isinstance(lidar, SparseDepth) else int(np.count_nonzero(lidar > 0)),
         "uv_spread": uv_spread(lidar),
+        "scale_spread": fitted["scale_spread"],
+        "shift_rel": fitted["shift_rel"],
+        "structure_ratio": fitted["structure_ratio"],
         "exposure": exposure(image),
         "sharpness": sharpness(image),
     }

@@ -2,7 +2,7 @@
 
 Public: :class:`Rule`, :data:`RULES_TABLE`, :data:`SIGNALS_TABLE`, :data:`RULES`, :data:`PATTERNS`,
 :data:`PATTERN_NAMES`, :data:`RULE_PATTERNS`, :data:`RULE_INPUTS`, :func:`rule`,
-:func:`evaluate`, :class:`Verdicts`, :func:`verdict_row`, :func:`rules_markdown`; re-exported from :mod:`labelgen.thresholds`: :data:`THRESHOLD_KEYS`,
+:func:`evaluate`, :class:`Verdicts`, :func:`verdict_row`, :func:`not_applicable_reason`, :func:`rules_markdown`; re-exported from :mod:`labelgen.thresholds`: :data:`THRESHOLD_KEYS`,
 :data:`REJECT_KEYS`, :data:`ATTRIBUTION_KEYS`, :func:`packaged_defaults`,
 :func:`normalise_filter_config`, :func:`thresholds_for`.
 
@@ -13,19 +13,31 @@ Public: :class:`Rule`, :data:`RULES_TABLE`, :data:`SIGNALS_TABLE`, :data:`RULES`
 ``max``: ``metric > key``; ``bounds``: outside ``[lo, hi]``; ``flag``: the column is true). A
 missing metric (null/NaN) never fires its rule: the rule is *not applicable* to that image
 (:attr:`Verdicts.not_applicable`); so are the scale and shift rules for a degenerate alignment,
-whose identity result (1, 0) says nothing. ``accepted`` is false exactly when at least one rule
+whose identity result (1, 0) says nothing, and so are the other alignment rules.
+A missing ``overlap`` (the model outputs no mask: ``mask_source = none``) makes ``low_overlap``
+not applicable. ``accepted`` is false exactly when at least one rule
 fired. Rule ids are stable (they are stored in the shards' ``reasons``).
 
 Pattern mapping (the image-quality signals of :data:`SIGNALS_TABLE` only attribute, they never
 reject): ``bad_exposure = exposure > exposure_max``, ``blurred = sharpness < sharpness_min``, and
-``bad_depth = high_abs_rel or low_delta1``:
+``bad_depth = (high_abs_rel or low_delta1) and not alignment_collapse``:
 
 * (a) semantic misinterpretation: ``low_overlap and not bad_exposure``
 * (b) photometric instability: ``bad_exposure and (low_overlap or bad_depth)``
 * (c) structural ambiguity: ``bad_depth and not bad_exposure and not blurred``
 * (d) motion artifacts: ``bad_depth and not bad_exposure and blurred``
 * (e) alignment ill-conditioning: any of ``few_lidar_points``, ``low_uv_spread``,
-  ``scale_out_of_bounds``, ``shift_out_of_bounds``, ``degenerate_alignment``
+  ``scale_out_of_bounds``, ``shift_out_of_bounds``, ``degenerate_alignment``, ``ill_conditioned_fit``,
+  ``shift_rel_out_of_bounds``
+* ``collapse`` (labelgen's, not DVGT's): ``alignment_collapse``. A collapsed fit (the aligned depth
+  much flatter than the LiDAR: model-depth outliers pulled the fit) makes the depth rules fire too,
+  but then they measure the alignment, not the model, so such an image is never (b)-(d).
+
+Which alignment bounds are in force is the ``[filter] scale_bounds`` setting
+(:mod:`labelgen.thresholds`): ``relative`` (default) keeps the unit-free checks
+(``ill_conditioned_fit``, ``shift_rel_out_of_bounds``) and switches DVGT's absolute
+``scale_out_of_bounds`` / ``shift_out_of_bounds`` off (their keys default to +-inf); ``absolute``
+does the opposite with DVGT's packaged values. ``alignment_collapse`` is unit-free and on in both.
 
 (d) requires normal exposure because a clipped image also loses its Laplacian energy: it would
 look blurred, and the exposure is the better explanation. An image can carry several patterns.
@@ -37,6 +49,7 @@ The ``[filter]`` config (keys, ranges, packaged per-dataset defaults) is :mod:`l
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -74,6 +87,7 @@ __all__ = [
     "evaluate",
     "Verdicts",
     "verdict_row",
+    "not_applicable_reason",
     "rules_markdown",
 ]
 
@@ -95,11 +109,13 @@ class Rule:
     metric: str
     kind: RuleKind
     threshold_keys: tuple[str, ...]
-    patterns: str
+    patterns: tuple[str, ...]
     doc: str
     judged_when_degenerate: bool = True
 
     def __post_init__(self) -> None:
+        if isinstance(self.patterns, str):
+            raise ValueError(f"rule {self.id}: patterns is a tuple of pattern ids, e.g. ('b', 'c'), not a string")
         n_keys = {"min": 1, "max": 1, "bounds": 2, "flag": 0}[self.kind]
         if len(self.threshold_keys) != n_keys:
             raise ValueError(f"rule {self.id}: kind {self.kind!r} takes {n_keys} threshold keys")
@@ -132,42 +148,53 @@ class Rule:
 
 
 # Bumped when a rule's logic changes, so verdicts judged by older rules are re-judged on resume.
-RULES_VERSION = 1
+# 2: ill_conditioned_fit, shift_rel_out_of_bounds, alignment_collapse; the collapse pattern.
+RULES_VERSION = 2
 
 RULES_TABLE: tuple[Rule, ...] = (
-    Rule("low_overlap", "overlap", "min", ("overlap_min",), "ab",
+    Rule("low_overlap", "overlap", "min", ("overlap_min",), ("a", "b"),
          "the model's valid mask misses LiDAR pixels (sky or void where there is a surface)"),
-    Rule("high_abs_rel", "abs_rel", "max", ("abs_rel_max",), "bcd",
+    Rule("high_abs_rel", "abs_rel", "max", ("abs_rel_max",), ("b", "c", "d"),
          "the aligned depth disagrees with LiDAR on average"),
-    Rule("low_delta1", "delta1", "min", ("delta1_min",), "bcd",
+    Rule("low_delta1", "delta1", "min", ("delta1_min",), ("b", "c", "d"),
          "too few LiDAR pixels within 25 % of the aligned depth"),
-    Rule("scale_out_of_bounds", "scale", "bounds", ("scale_min", "scale_max"), "e",
-         "the alignment's scale is implausible", judged_when_degenerate=False),
-    Rule("shift_out_of_bounds", "shift", "bounds", ("shift_min", "shift_max"), "e",
-         "the alignment's shift is implausible", judged_when_degenerate=False),
-    Rule("few_lidar_points", "lidar_points", "min", ("lidar_points_min",), "e",
+    Rule("scale_out_of_bounds", "scale", "bounds", ("scale_min", "scale_max"), ("e",),
+         "the alignment's scale is implausible (absolute: assumes metric model output)",
+         judged_when_degenerate=False),
+    Rule("shift_out_of_bounds", "shift", "bounds", ("shift_min", "shift_max"), ("e",),
+         "the alignment's shift is implausible (absolute, in metres)", judged_when_degenerate=False),
+    Rule("few_lidar_points", "lidar_points", "min", ("lidar_points_min",), ("e",),
          "too few LiDAR pixels to trust the alignment"),
-    Rule("low_uv_spread", "uv_spread", "min", ("uv_spread_min",), "e",
+    Rule("low_uv_spread", "uv_spread", "min", ("uv_spread_min",), ("e",),
          "the LiDAR pixels cover too small a part of the image"),
-    Rule("degenerate_alignment", "degenerate", "flag", (), "e",
+    Rule("degenerate_alignment", "degenerate", "flag", (), ("e",),
          "the alignment could not determine scale and shift"),
+    Rule("ill_conditioned_fit", "scale_spread", "max", ("scale_spread_max",), ("e",),
+         "the image's own LiDAR pixels do not pin the scale down: it moves between random halves",
+         judged_when_degenerate=False),
+    Rule("shift_rel_out_of_bounds", "shift_rel", "bounds", ("shift_rel_min", "shift_rel_max"), ("e",),
+         "the shift is large for the scene's depths (shift / median LiDAR depth)", judged_when_degenerate=False),
+    Rule("alignment_collapse", "structure_ratio", "min", ("structure_ratio_min",), ("collapse",),
+         "the fit lost the LiDAR's structure (aligned depth far flatter than the LiDAR)",
+         judged_when_degenerate=False),
 )  # fmt: skip
 # Attribution signals: evaluated like rules, they never reject; they pick the pattern.
 SIGNALS_TABLE: tuple[Rule, ...] = (
-    Rule("bad_exposure", "exposure", "max", ("exposure_max",), "", "a large share of clipped grey values"),
-    Rule("blurred", "sharpness", "min", ("sharpness_min",), "", "little Laplacian energy (blur)"),
+    Rule("bad_exposure", "exposure", "max", ("exposure_max",), (), "a large share of clipped grey values"),
+    Rule("blurred", "sharpness", "min", ("sharpness_min",), (), "little Laplacian energy (blur)"),
 )
 RULES: tuple[str, ...] = tuple(r.id for r in RULES_TABLE)
-PATTERNS = ("a", "b", "c", "d", "e")
+PATTERNS = ("a", "b", "c", "d", "e", "collapse")
 PATTERN_NAMES: dict[str, str] = {
     "a": "semantic misinterpretation",
     "b": "photometric instability",
     "c": "structural ambiguity",
     "d": "motion artifacts",
     "e": "alignment ill-conditioning",
+    "collapse": "alignment collapse",
 }
 # Which patterns each rule can lead to (for documentation and reports; `evaluate` is the truth).
-RULE_PATTERNS: dict[str, str] = {r.id: r.patterns for r in RULES_TABLE}
+RULE_PATTERNS: dict[str, tuple[str, ...]] = {r.id: r.patterns for r in RULES_TABLE}
 # Columns the rules and signals read (shard columns; also what calibrate and re-judging load).
 RULE_INPUTS: tuple[str, ...] = (*METRIC_NAMES, "scale", "shift", "degenerate")
 _BY_ID = {r.id: r for r in RULES_TABLE + SIGNALS_TABLE}
@@ -180,7 +207,7 @@ def rule(rule_id: str) -> Rule:
 
 @dataclass
 class Verdicts:
-    """Vectorised verdicts of N images, booleans: ``fired`` (N, len(RULES)), ``patterns`` (N, 5),
+    """Vectorised verdicts of N images, booleans: ``fired`` (N, len(RULES)), ``patterns`` (N, len(PATTERNS)),
     ``not_applicable`` (N, len(RULES): the rule could not judge the image, its metric is missing or,
     for scale/shift, the alignment is degenerate; such a rule never fires)."""
 
@@ -224,8 +251,8 @@ def _col(metrics: Mapping[str, Any], name: str, n: int) -> np.ndarray:
 def evaluate(metrics: Mapping[str, Any], thresholds: Mapping[str, float]) -> Verdicts:
     """Apply the rules and the pattern mapping to N images at once.
 
-    ``metrics`` maps the :data:`RULE_INPUTS` (``overlap, abs_rel, delta1, lidar_points, uv_spread,
-    exposure, sharpness, scale, shift, degenerate``) to scalars or length-N sequences (``None`` or
+    ``metrics`` maps the :data:`RULE_INPUTS` (the metric columns, ``scale``, ``shift``,
+    ``degenerate``) to scalars or length-N sequences (``None`` or
     NaN = missing; an absent ``degenerate`` means not degenerate); other keys (e.g. the rest of a
     shard row) are ignored. ``thresholds``: every key of :data:`THRESHOLD_KEYS`.
     """
@@ -248,10 +275,12 @@ def evaluate(metrics: Mapping[str, Any], thresholds: Mapping[str, float]) -> Ver
             na[:, j] |= deg
     f = {r.id: fired[:, j] for j, r in enumerate(RULES_TABLE)}
     bad_exposure, blurred = (s.fires(cols[s.metric], thresholds) for s in SIGNALS_TABLE)
-    bad_depth = f["high_abs_rel"] | f["low_delta1"]
+    collapse = f["alignment_collapse"]
+    # A collapsed fit makes the depth metrics measure the alignment, not the model: not (b)-(d).
+    bad_depth = (f["high_abs_rel"] | f["low_delta1"]) & ~collapse
     alignment = np.zeros(n, bool)
     for r in RULES_TABLE:
-        if r.patterns == "e":
+        if r.patterns == ("e",):
             alignment |= f[r.id]
     pat = np.stack(
         [
@@ -260,6 +289,7 @@ def evaluate(metrics: Mapping[str, Any], thresholds: Mapping[str, float]) -> Ver
             bad_depth & ~bad_exposure & ~blurred,
             bad_depth & ~bad_exposure & blurred,
             alignment,
+            collapse,
         ],
         axis=1,
     )
@@ -270,6 +300,30 @@ def verdict_row(metrics: Mapping[str, Any], thresholds: Mapping[str, float]) -> 
     """``{accepted, reasons, patterns}`` of one image (scalar metrics)."""
     v = evaluate(metrics, thresholds)
     return {"accepted": bool(v.accepted[0]), "reasons": v.reasons(0), "patterns": v.pattern_list(0)}
+
+
+def not_applicable_reason(rule_id: str, row: Mapping[str, Any]) -> str | None:
+    """Why rule ``rule_id`` could not judge ``row`` (a mapping with its shard columns), as one line
+    such as ``overlap not applicable: the model outputs no mask``; ``None`` when the rule could judge it."""
+    r = rule(rule_id)
+    if not r.judged_when_degenerate and row.get("degenerate"):
+        return f"{r.metric} not applicable: the alignment is degenerate"
+    value = row.get(r.metric)
+    if r.kind == "flag" or (value is not None and not (isinstance(value, float) and math.isnan(value))):
+        return None
+    if r.metric == "overlap" and row.get("mask_source") == "none":
+        return "overlap not applicable: the model outputs no mask"
+    if row.get("lidar_points") == 0:
+        return f"{r.metric} not applicable: the image has no LiDAR pixel"
+    if row.get("mask_source") is None and r.metric in _NEW_METRICS:
+        return f"{r.metric} not applicable: the build is older than this metric (run `labelgen upgrade OUT`)"
+    if r.metric in ("abs_rel", "delta1", "structure_ratio", "scale_spread", "shift_rel"):
+        return f"{r.metric} not applicable: no LiDAR pixel with a label to fit or score"
+    return f"{r.metric} not applicable: the metric is missing"
+
+
+# Metrics added with METRICS_VERSION 2 (null in builds from before it until `labelgen upgrade`).
+_NEW_METRICS = ("scale_spread", "shift_rel", "structure_ratio", "abs_rel_holdout", "delta1_holdout")
 
 
 def rules_markdown() -> str:

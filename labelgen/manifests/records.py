@@ -126,9 +126,14 @@ class Metrics:
 
     overlap: float | None = None
     abs_rel: float | None = None
+    abs_rel_holdout: float | None = None
     delta1: float | None = None
+    delta1_holdout: float | None = None
     lidar_points: int | None = None
     uv_spread: float | None = None
+    scale_spread: float | None = None
+    shift_rel: float | None = None
+    structure_ratio: float | None = None
     exposure: float | None = None
     sharpness: float | None = None
 
@@ -164,12 +169,15 @@ class Verdict:
 @dataclass
 class ImageRecord:
     """Everything labelgen stores about one image. ``error`` set means no labels (a row that
-    names the failing file); ``verdict`` is then the rejecting default."""
+    names the failing file); ``verdict`` is then the rejecting default. ``mask_source``: where the
+    model's valid mask came from (``model``, ``none``: the model outputs no mask; ``unknown``: a build
+    upgraded from before this column)."""
 
     identity: ImageIdentity
     geometry: ImageGeometry
     depth: bytes | None = None
     lidar_depth: bytes | None = None
+    mask_source: str | None = None
     image: bytes | None = None
     alignment: Alignment = field(default_factory=Alignment)
     metrics: Metrics = field(default_factory=Metrics)
@@ -187,6 +195,7 @@ class ImageRecord:
             **self.geometry.columns(),
             "depth": self.depth,
             "lidar_depth": self.lidar_depth,
+            "mask_source": self.mask_source,
             **self.alignment.columns(),
             **self.metrics.columns(),
             "error": self.error,
@@ -221,7 +230,7 @@ def check_row(row: dict[str, Any], fields: tuple[str, ...], what: str) -> None:
 _RECORD_FIELDS = (
     tuple(f.name for f in dataclasses.fields(ImageIdentity))
     + tuple(f.name for f in dataclasses.fields(ImageGeometry))
-    + ("depth", "lidar_depth")
+    + ("depth", "lidar_depth", "mask_source")
     + tuple(f.name for f in dataclasses.fields(Alignment))
     + tuple(f.name for f in dataclasses.fields(Metrics))
     + ("error", "image")

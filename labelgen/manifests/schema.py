@@ -49,7 +49,8 @@ __all__ = [
 SCHEMA_VERSION = 2
 # Versions whose folders labelgen can still read after `labelgen upgrade` (1: verdicts inside shards).
 READABLE_SCHEMA_VERSIONS = (2,)
-METRICS_VERSION = 1
+# 2: scale_spread, shift_rel, structure_ratio, abs_rel_holdout, delta1_holdout (and the mask_source column).
+METRICS_VERSION = 2
 CODEC = "png16-depth256"
 
 
@@ -89,6 +90,9 @@ LABEL_COLUMNS: tuple[Column, ...] = (
     # labels
     Column("depth", pa.binary(), "label", "m (png16: value/256)", "aligned dense depth, 0 = none"),
     Column("lidar_depth", pa.binary(), "label", "m (png16: value/256)", "projected sparse LiDAR depth, 0 = none"),
+    Column(
+        "mask_source", pa.string(), "label", doc="where the valid mask came from: model, none (no mask output), unknown"
+    ),
     # alignment
     Column("scale", _F64, "alignment", "1", "alignment scale: depth = scale * model + shift"),
     Column("shift", _F64, "alignment", "m", "alignment shift"),
@@ -98,9 +102,14 @@ LABEL_COLUMNS: tuple[Column, ...] = (
     # metrics (labelgen.filters.metrics defines them)
     Column("overlap", _F64, "metric", "percent", "LiDAR pixels inside the model mask"),
     Column("abs_rel", _F64, "metric", "1", "mean |a - l| / l over LiDAR pixels"),
+    Column("abs_rel_holdout", _F64, "metric", "1", "abs_rel of fits on random halves, on the other halves"),
     Column("delta1", _F64, "metric", "0..1", "share of LiDAR pixels with max(a/l, l/a) < 1.25"),
+    Column("delta1_holdout", _F64, "metric", "0..1", "delta1 of fits on random halves, on the other halves"),
     Column("lidar_points", pa.int32(), "metric", doc="LiDAR pixels after the z-buffer"),
     Column("uv_spread", _F64, "metric", "px at 512 px width", "mean std of the LiDAR pixel coordinates"),
+    Column("scale_spread", _F64, "metric", "1", "std / median of the fit's scale over random halves"),
+    Column("shift_rel", _F64, "metric", "1", "shift / median LiDAR depth of the fit pixels"),
+    Column("structure_ratio", _F64, "metric", "1", "IQR of the aligned depth / IQR of the LiDAR depth"),
     Column("exposure", _F64, "metric", "0..1", "share of clipped grey pixels"),
     Column("sharpness", _F64, "metric", "grey level^2", "variance of the Laplacian at 512 px width"),
     # error
