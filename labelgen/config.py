@@ -63,8 +63,10 @@ class LidarConfig:
 
 @dataclass
 class AlignConfig:
-    method: str = "roe"  # roe | scale_only | least_squares
-    trunc: float = 0.0  # > 0: truncated ROE, sum of min(trunc, w|r|)
+    # roe_robust (default: truncated ROE at tau = trunc or 1.0, resists model-depth outliers) | roe (DVGT's
+    # plain ROE) | scale_only | least_squares; see labelgen.align.fit
+    method: str = "roe_robust"
+    trunc: float = 0.0  # roe: > 0 = truncated ROE, sum of min(trunc, w|r|); roe_robust: its tau (0 = 1.0)
     min_points: int = 2
 
 
@@ -106,8 +108,9 @@ class Config:
             raise ConfigError("projection.see_through_window_px must be 0, 1 or an odd number of pixels")
         if self.lidar.sweeps < 0:
             raise ConfigError("lidar.sweeps must be >= 0")
-        if self.align.method not in ("roe", "scale_only", "least_squares"):
-            raise ConfigError(f"align.method must be one of roe, scale_only, least_squares, not {self.align.method!r}")
+        methods = ("roe_robust", "roe", "scale_only", "least_squares")  # labelgen.align.METHODS
+        if self.align.method not in methods:
+            raise ConfigError(f"align.method must be one of {', '.join(methods)}, not {self.align.method!r}")
         if self.align.trunc < 0 or not math.isfinite(self.align.trunc):
             raise ConfigError("align.trunc must be a finite number >= 0 (0 disables truncation)")
         if self.model.batch_size < 1:

@@ -17,6 +17,7 @@ retries, output validation); what the config decides is resolved once per scene
 
 from __future__ import annotations
 
+import functools
 import os
 import queue
 import threading
@@ -170,13 +171,7 @@ def align_depth(
     keep &= np.isfinite(d_px)
     d = d_px[keep]
     lid = lidar.depth[keep]
-    method = settings.align_method
-    if method == "roe":
-        res = align.roe(d, lid, trunc=settings.align_trunc, min_points=settings.align_min_points)
-    elif method == "scale_only":
-        res = align.scale_only(d, lid)
-    else:
-        res = align.least_squares(d, lid)
+    res = align.fit(d, lid, settings.align_method, settings.align_trunc, settings.align_min_points)
     return res, lidar.lin[keep]
 
 
@@ -195,12 +190,26 @@ def label_image(
     settings = SceneSettings.from_config(cfg)
     res, _ = align_depth(output.depth, output.mask, pending.lidar, settings)
     rec.alignment = Alignment.from_result(res)
+    rec.mask_source = output.mask_source
     aligned = None
     if not res.degenerate:
         aligned = np.where(output.mask, res.scale * output.depth + res.shift, 0.0).astype(np.float32)
         aligned[aligned <= 0] = 0.0
         rec.depth = encode_depth(aligned, settings.depth_codec)
-    rec.metrics = Metrics.from_mapping(compute_metrics(pending.image, pending.lidar, output.mask, aligned))
+    fit = functools.partial(
+        align.fit, method=settings.align_method, trunc=settings.align_trunc, min_points=settings.align_min_points
+    )
+    metrics = compute_metrics(
+        pending.image,
+        pending.lidar,
+        output.mask,
+        aligned,
+        model_depth=output.depth,
+        alignment=res,
+        fit=fit,
+        mask_source=output.mask_source,
+    )
+    rec.metrics = Metrics.from_mapping(metrics)
     return rec
 
 

@@ -55,10 +55,15 @@ class DepthInput:
 
 @dataclass
 class DepthOutput:
-    """Dense ``depth`` (H, W) float32 (metres or affine) and ``mask`` (H, W) bool (True = valid)."""
+    """Dense ``depth`` (H, W) float32 (metres or affine) and ``mask`` (H, W) bool (True = valid).
+
+    ``mask_source``: ``"model"`` when the model itself outputs the mask (sky / void invalid), ``"none"``
+    when it outputs none and the mask only marks pixels with usable depth (the overlap metric then
+    cannot measure and is left null)."""
 
     depth: np.ndarray
     mask: np.ndarray
+    mask_source: str = "model"
 
 
 class DepthModel(Protocol):
@@ -118,9 +123,12 @@ def validate_output(out: Any, height: int, width: int, image_path: str) -> Depth
     with np.errstate(over="ignore", invalid="ignore"):  # out of float32 range -> inf, refused below
         depth = depth.astype(np.float32, copy=False)
     valid = mask if mask.dtype == bool else mask.astype(bool)
+    source = getattr(out, "mask_source", "model")
+    if source not in ("model", "none"):
+        raise DepthModelError(f"{image_path}: model mask_source is {source!r}; expected 'model' or 'none'")
     # Fast path: the whole image is finite and non-negative (two passes, no gather).
     if depth.size and np.isfinite(depth).all() and depth.min() >= 0:
-        return DepthOutput(depth=depth, mask=valid)
+        return DepthOutput(depth=depth, mask=valid, mask_source=source)
     vals = depth[valid]
     n_bad = int(np.count_nonzero(~np.isfinite(vals)))
     if n_bad:
@@ -128,7 +136,7 @@ def validate_output(out: Any, height: int, width: int, image_path: str) -> Depth
     n_neg = int(np.count_nonzero(vals < 0))
     if n_neg:
         raise DepthModelError(f"{image_path}: model returned negative depth on {n_neg} valid pixels")
-    return DepthOutput(depth=depth, mask=valid)
+    return DepthOutput(depth=depth, mask=valid, mask_source=source)
 
 
 def check_input(inp: DepthInput) -> None:

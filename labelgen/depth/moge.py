@@ -231,6 +231,8 @@ class MoGeModel:
             depth, mask = self._infer([p[0] for p in prepared], [p[2] for p in prepared])
         except Exception as e:  # noqa: BLE001 - torch errors (OOM, shape) fail the batch
             raise DepthModelError(f"MoGe model {self.identity['file']} failed: {type(e).__name__}: {e}") from e
+        # A MoGe without a mask head gives none: the mask then only marks positive depth (not a model mask).
+        source = getattr(self, "_mask_source", "model")
         results: list[DepthOutput | DepthModelError] = []
         for k, (inp, (_, K_v, _)) in enumerate(zip(inputs, prepared)):
             height, width = np.asarray(inp.image).shape[:2]
@@ -241,7 +243,7 @@ class MoGeModel:
             finite = np.isfinite(d)
             m = m & finite & (d > 0)
             d = np.where(finite, d, 0.0).astype(np.float32)
-            results.append(DepthOutput(depth=d, mask=m))
+            results.append(DepthOutput(depth=d, mask=m, mask_source=source))
         return results
 
     # -- internals ----------------------------------------------------------------------------
@@ -282,6 +284,7 @@ class MoGeModel:
         depth = out["depth"]
         mask = out.get("mask")
         depth_np = depth.float().cpu().numpy() if hasattr(depth, "cpu") else np.asarray(depth, np.float32)
+        self._mask_source = "none" if mask is None else "model"
         if mask is None:
             mask_np = np.isfinite(depth_np) & (depth_np > 0)
         else:

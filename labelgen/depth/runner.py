@@ -213,4 +213,5 @@ class BatchedDepthRunner(ABC):
         if spec.output_kind == "disparity" and not valid_m.all():
             mask = mask & resize_mask(valid_m, size)
         depth *= mask  # zero outside the mask (0 = no depth); cheaper than boolean-index assignment
-        return DepthOutput(depth=depth, mask=mask)
+        # Without a mask output the mask only marks usable depth: not a model mask (overlap cannot measure).
+        return DepthOutput(depth=depth, mask=mask, mask_source="none" if mask_m is None else "model")
