@@ -432,3 +432,21 @@ def test_labelgen_build_on_the_sample_writes_valid_shards(tmp_path: Path) -> Non
     assert all(r["error"] is None and r["dataset"] == "kitti" and r["scene"] == REAL_DRIVE for r in rows)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["totals"]["images"] == 4 and manifest["totals"]["errors"] == 0
+
+
+@real
+def test_real_calibration_rotations_are_far_inside_the_validation_tolerance() -> None:
+    """The 7-digit rotations of the real files deviate from orthonormal by < 1e-7 (measured max
+    9.97e-08, R_01), four orders of magnitude inside ROTATION_TOL, which catches corruption."""
+    from labelgen.adapters.validate import ROTATION_TOL
+
+    worst = 0.0
+    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt"):
+        calib = read_calib_file(REAL / DATE / name)
+        for key, values in calib.items():
+            if key == "R" or key.startswith(("R_rect_", "R_0")):
+                R = values.reshape(3, 3)
+                worst = max(worst, float(np.abs(R.T @ R - np.eye(3)).max()))
+                assert np.linalg.det(R) > 0
+    assert 1e-8 < worst < 2e-7 and worst < ROTATION_TOL / 1000
+    assert all(c.error is None for f in _frames(REAL, REAL_DRIVE) for c in f.cameras)
