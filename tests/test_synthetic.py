@@ -15,10 +15,13 @@ from labelgen.geometry import lidar_depth_image, make_T, quat_to_rot, transform_
 from labelgen.synthetic import generate_world
 from labelgen.synthetic import inject as inj
 from labelgen.synthetic import scene as sc
+from labelgen.synthetic.egobody import EgoBody, body_mask
 from labelgen.synthetic.inject import (
+    COLLAPSE_LIDAR_SHARE,
     MIN_DEPTH_RATIO,
     MIN_LIDAR_SHARE,
     OCCLUDER_DISTANCES_M,
+    PATTERNS,
     clipped_share,
     fit_weighted_l1,
     identity_is_optimal,
@@ -95,6 +98,18 @@ class _Devkit:
 
 def _injections(root: Path) -> dict[str, dict]:
     return {r["image_path"]: r for r in json.loads((root / "truth" / "injections.json").read_text())}
+
+
+def _body(root: Path, sd: dict) -> np.ndarray | None:
+    """The true ego-body mask of the camera of ``sd`` (None: that camera does not see the body)."""
+    rec = _injections(root).get(sd["filename"], {}).get("ego_body")
+    return None if rec is None else cv2.imread(str(root / rec["mask_path"]), cv2.IMREAD_GRAYSCALE) > 0
+
+
+def _visible(root: Path, sd: dict, lidar_depth: np.ndarray) -> np.ndarray:
+    """The LiDAR depth image without the pixels on the ego body (what labelgen keeps with self-masking)."""
+    body = _body(root, sd)
+    return lidar_depth if body is None else np.where(body, 0.0, lidar_depth).astype(np.float32)
 
 
 # --- layout -------------------------------------------------------------------------------------
@@ -183,6 +198,13 @@ def test_keyframe_lidar_lands_on_the_true_depth_of_every_camera(world: Path) -> 
         for ch in CAMERA_CHANNELS:
             lid = dk.lidar_depth(kf[ch], kf["LIDAR_TOP"])
             truth = dk.truth(kf[ch])
+            body = _body(world, kf[ch])
+            if body is not None:
+                # The LiDAR sees the ground behind the ego body: every point painted onto the body is
+                # far behind the body's own depth (this is what self-masking removes).
+                on = (lid > 0) & body
+                assert on.sum() > 100 and np.all(lid[on] > 2.0 * truth[on]), ch
+                lid = _visible(world, kf[ch], lid)
             hit = lid > 0
             if inj.get(kf[ch]["filename"], {}).get("pattern") == "e":
                 continue  # almost no LiDAR left by design
@@ -299,7 +321,13 @@ def test_sim_model_returns_truth_under_a_near_metric_affine(world: Path) -> None
     inj = _injections(world)
     model = SimModel(world, seed=0)
     assert model.identity == {"backend": "sim", "file": None, "sha256": None, "seed": 0}
-    cams = [r for r in dk.sd.values() if r["fileformat"] == "jpg" and r["filename"] not in inj]
+    # The ego body needs nothing of the model (it sees the body and returns its true depth).
+    cams = [
+        r
+        for r in dk.sd.values()
+        if r["fileformat"] == "jpg" and inj.get(r["filename"], {}).get("pattern") in (None, "ego_body")
+    ]
+    assert any(inj.get(r["filename"], {}).get("pattern") == "ego_body" for r in cams)
     outs = model.predict([DepthInput(dk.rgb(r), dk.camera(r)[0], r["filename"]) for r in cams])
     for r, out in zip(cams, outs, strict=True):
         assert isinstance(out, DepthOutput)
@@ -343,7 +371,7 @@ def test_injection_schedule_is_seeded_balanced_and_one_per_image() -> None:
 def test_injected_images_differ_from_clean_ones_as_designed(world: Path, clean_world: Path) -> None:
     dk, dk0 = _Devkit(world), _Devkit(clean_world)
     inj = _injections(world)
-    assert sorted(r["pattern"] for r in inj.values()) == list("abcde")
+    assert sorted(r["pattern"] for r in inj.values() if r["pattern"] in PATTERNS) == list("abcde")
     by_file = {r["filename"]: r for r in dk.sd.values()}
     clean_by_file = {r["filename"]: r for r in dk0.sd.values()}
     for path, rec in inj.items():
@@ -353,7 +381,7 @@ def test_injected_images_differ_from_clean_ones_as_designed(world: Path, clean_w
         rgb, rgb0 = dk.rgb(sd), dk0.rgb(sd0)
         if rec["pattern"] == "a":
             z = np.load(world / "truth" / (Path(path).name[:-4] + ".npz"))
-            lid = dk.lidar_depth(sd, lidar_sd) > 0
+            lid = _visible(world, sd, dk.lidar_depth(sd, lidar_sd)) > 0
             assert (lid & z["inject_mask"]).sum() / lid.sum() >= 0.15
             assert clipped_share(rgb) < 0.05
         elif rec["pattern"] == "b":
@@ -382,10 +410,12 @@ def test_reference_filter_metrics_catch_each_pattern_and_pass_clean_images(world
             sd = kf[ch]
             rgb = dk.rgb(sd)
             out = model.predict([DepthInput(rgb, dk.camera(sd)[0], sd["filename"])])[0]
-            m = image_metrics(out.depth, out.mask, dk.lidar_depth(sd, kf["LIDAR_TOP"]), rgb)
+            lidar = dk.lidar_depth(sd, kf["LIDAR_TOP"])
+            # Judged as labelgen does with self-masking on: no LiDAR on the ego body.
+            m = image_metrics(out.depth, out.mask, _visible(world, sd, lidar), rgb)
             fired = set(failed_rules(m))
             pattern = inj.get(sd["filename"], {}).get("pattern")
-            if pattern is None:
+            if pattern in (None, "ego_body"):
                 assert not fired, (ch, m)
             elif pattern == "a":
                 assert "overlap" in fired and m["exposure"] < 0.05
@@ -401,6 +431,10 @@ def test_reference_filter_metrics_catch_each_pattern_and_pass_clean_images(world
                 assert m["scale"] == pytest.approx(s_true, rel=0.06), (pattern, m)
             elif pattern == "e":
                 assert m["lidar_points"] < 300 or m["uv_spread"] < 40
+            elif pattern == "collapse":
+                # Far-depth outliers on a few % of the LiDAR pixels collapse the plain ROE fit.
+                assert m["scale"] < 0.05 and "scale" in fired, m
+                assert m["overlap"] >= 0.97 and m["exposure"] < 0.05
 
 
 def test_occluders_are_placed_nearer_until_the_lidar_sees_them(world: Path) -> None:
@@ -519,12 +553,12 @@ def test_relocate_takes_the_first_free_expressible_slot_under_the_schedule_const
 def _ratio_of(dk: _Devkit, rec: dict) -> float:
     by_file = {r["filename"]: r for r in dk.sd.values()}
     sd = by_file[rec["image_path"]]
-    return lidar_depth_ratio(dk.lidar_depth(sd, dk.keyframes(sd["sample_token"])["LIDAR_TOP"]))
+    return lidar_depth_ratio(_visible(dk.root, sd, dk.lidar_depth(sd, dk.keyframes(sd["sample_token"])["LIDAR_TOP"])))
 
 
 def test_every_injected_b_c_d_image_has_the_depth_range_to_express_its_failure(world: Path) -> None:
     dk = _Devkit(world)
-    recs = [r for r in _injections(world).values() if r["pattern"] in "bcd"]
+    recs = [r for r in _injections(world).values() if r["pattern"] in ("b", "c", "d")]
     assert sorted(r["pattern"] for r in recs) == list("bcd")
     for rec in recs:
         assert rec["expressible"] is True and "moved_from" not in rec
@@ -543,7 +577,7 @@ def test_an_injection_planned_on_too_flat_a_view_moves_to_a_camera_that_can_expr
     monkeypatch.setattr(inj, "MIN_DEPTH_RATIO", 4.5)
     root = generate_world(tmp_path, **kw).root
     dk = _Devkit(root)
-    recs = list(_injections(root).values())
+    recs = [r for r in _injections(root).values() if r["pattern"] in PATTERNS]
     assert sorted(r["pattern"] for r in recs) == list("abcde")  # same counts, one failure per image
     moved = [r for r in recs if "moved_from" in r]
     assert moved, "the stricter rule should move at least one injection in this world"
@@ -570,3 +604,118 @@ def test_an_injection_planned_on_too_flat_a_view_moves_to_a_camera_that_can_expr
     # The moved injection's model error is built on its new camera (the sim model reads it there).
     z = np.load(root / "truth" / (Path(moved[0]["image_path"]).name[:-4] + ".npz"))
     assert "inject_depth" in z.files and z["inject_mask"].any()
+
+
+# --- the ego body -------------------------------------------------------------------------------
+
+
+def test_the_ego_body_is_seen_by_cam_back_only_with_its_true_depth_and_recorded(world: Path) -> None:
+    dk = _Devkit(world)
+    inj = _injections(world)
+    wj = json.loads((world / "truth" / "world.json").read_text())["scenes"][0]
+    assert list(wj["ego_body"]["cameras"]) == ["CAM_BACK"]
+    body = EgoBody.from_json(wj["ego_body"])
+    mask = cv2.imread(str(world / wj["ego_body"]["cameras"]["CAM_BACK"]["mask_path"]), cv2.IMREAD_GRAYSCALE) > 0
+    assert 0.1 < mask.mean() < 0.2
+    assert mask[-1].mean() > 0.9 and not mask[: H // 2].any()  # a band at the image bottom
+    cams = [r for r in dk.sd.values() if r["fileformat"] == "jpg"]
+    back = [r for r in cams if dk.channel(r) == "CAM_BACK"]
+    assert len(back) == 2
+    for sd in back:
+        rec = inj[sd["filename"]]
+        assert rec["ego_body"]["mask_path"] == wj["ego_body"]["cameras"]["CAM_BACK"]["mask_path"]
+        assert rec["ego_body"]["image_share"] == pytest.approx(mask.mean())
+        assert rec["pattern"] in PATTERNS or rec["pattern"] in ("ego_body", "collapse")
+        # The body is the nearest surface there: its true depth is well under the 1 m min LiDAR depth.
+        truth = dk.truth(sd)
+        assert np.all((truth[mask] > 0.1) & (truth[mask] < 1.0))
+        # Its mask is the known body model rendered through the written calibration.
+        K, T_world_cam = dk.camera(sd)
+        T_ego_cam = _pose(dk.cs[sd["calibrated_sensor_token"]])
+        np.testing.assert_array_equal(body_mask(body, K, T_ego_cam, W, H), mask)
+        # Recorded: the share of the image's projected LiDAR pixels that land on the body.
+        lid = dk.lidar_depth(sd, dk.keyframes(sd["sample_token"])["LIDAR_TOP"]) > 0
+        assert rec["ego_body"]["lidar_pixels_on_body"] == (lid & mask).sum() > 100
+    for sd in cams:
+        if dk.channel(sd) != "CAM_BACK":
+            assert "ego_body" not in inj.get(sd["filename"], {})
+
+
+def test_the_lidar_never_hits_the_ego_body_and_its_pixels_stay_the_same_across_frames(world: Path) -> None:
+    dk = _Devkit(world)
+    wj = json.loads((world / "truth" / "world.json").read_text())["scenes"][0]
+    e = np.array(wj["ego_body"]["ellipsoids"])[0]
+    for sd in [r for r in dk.sd.values() if r["fileformat"] == "pcd"]:
+        pts = np.fromfile(world / sd["filename"], dtype="<f4").reshape(-1, 5)[:, :3]
+        ego = transform_points(_pose(dk.cs[sd["calibrated_sensor_token"]]), pts)
+        q = np.sum(((ego - e[:3]) / e[3:]) ** 2, axis=1)
+        assert q.min() > 1.5  # no return on (or near) the body
+    mask = cv2.imread(str(world / wj["ego_body"]["cameras"]["CAM_BACK"]["mask_path"]), cv2.IMREAD_GRAYSCALE) > 0
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    back = sorted((r for r in dk.sd.values() if r["fileformat"] == "jpg" and dk.channel(r) == "CAM_BACK"),
+                  key=lambda r: r["timestamp"])  # fmt: skip
+    a, b = (dk.rgb(r).astype(np.float64) for r in back)
+    # Same pixels on the body (sensor noise and JPEG only), a different view everywhere else.
+    assert np.abs(a - b)[inner].mean() < 2.0
+    assert np.abs(a - b)[~mask].mean() > 10.0
+
+
+def test_a_clean_world_has_no_ego_body(clean_world: Path) -> None:
+    wj = json.loads((clean_world / "truth" / "world.json").read_text())
+    assert wj["parameters"]["ego_body"] is False and wj["scenes"][0]["ego_body"] is None
+    assert not list((clean_world / "truth").glob("egomask_*.png"))
+    assert json.loads((clean_world / "truth" / "injections.json").read_text()) == []
+
+
+# --- far-depth model outliers (collapse) ----------------------------------------------------------
+
+
+def test_a_collapse_image_has_far_depth_outliers_on_a_few_percent_of_its_lidar(world: Path) -> None:
+    dk = _Devkit(world)
+    recs = [r for r in _injections(world).values() if r["pattern"] == "collapse"]
+    assert len(recs) == 1  # round(0.05 * 12 images)
+    rec = recs[0]
+    err = rec["model_error"]
+    assert COLLAPSE_LIDAR_SHARE[0] - 0.005 <= err["region_lidar_share"] <= COLLAPSE_LIDAR_SHARE[1] + 0.005
+    assert err["collapsed"] is True and err["expected_fit"][0] < 0.05
+    sd = next(r for r in dk.sd.values() if r["filename"] == rec["image_path"])
+    z = np.load(world / "truth" / (Path(rec["image_path"]).name[:-4] + ".npz"))
+    region = z["inject_mask"]
+    lid = _visible(world, sd, dk.lidar_depth(sd, dk.keyframes(sd["sample_token"])["LIDAR_TOP"]))
+    assert (region & (lid > 0)).sum() / (lid > 0).sum() == pytest.approx(err["region_lidar_share"])
+    # The region is one patch of the scene (a connected blob), never sky.
+    n_comp, _ = cv2.connectedComponents(region.astype(np.uint8))
+    assert n_comp == 2 and np.all(z["depth"][region] > 0)
+    out = SimModel(world).predict([DepthInput(dk.rgb(sd), dk.camera(sd)[0], sd["filename"])])[0]
+    assert np.all(out.mask[region]) and np.median(out.depth[region]) > 200.0  # far, and kept valid
+    s, _t = roe_reference(out.depth[lid > 0][::2], lid[lid > 0][::2])
+    assert 0 < s < 0.05  # plain ROE collapses: the label becomes a near-flat plane
+
+
+def test_collapse_goes_only_to_images_the_a_to_e_schedule_left_clean() -> None:
+    assert sum(inj.collapse_counts(0, 9, 8, 0.05)) == round(0.05 * 432)
+    assert inj.collapse_counts(0, 9, 8, 0.05) == inj.collapse_counts(0, 9, 8, 0.05)
+    assert inj.collapse_counts(0, 2, 2, 0.0) == [0, 0]
+    with pytest.raises(ValueError, match="collapse_share"):
+        inj.collapse_counts(0, 1, 1, 1.5)
+    taken = {(0, "CAM_FRONT"), (1, "CAM_BACK"), (0, "CAM_BACK_LEFT")}
+    slots = inj.collapse_slots(4, 0, 2, 5, taken)
+    assert len(slots) == len(set(slots)) == 5 and not set(slots) & taken
+    assert slots == inj.collapse_slots(4, 0, 2, 5, taken) and slots != inj.collapse_slots(5, 0, 2, 5, taken)
+
+
+def test_the_new_classes_leave_the_a_to_e_injections_and_other_cameras_unchanged(tmp_path: Path) -> None:
+    kw = dict(scenes=1, samples=2, seed=5, width=96, height=54, inject=True, inject_share=0.5)
+    new = generate_world(tmp_path / "new", collapse_share=0.25, **kw).root
+    old = generate_world(tmp_path / "old", ego_body=False, collapse_share=0.0, **kw).root
+    recs_new, recs_old = _injections(new), _injections(old)
+    keep = ("pattern", "frame_index", "camera", "moved_from", "expressible")
+    a_to_e = {p: {k: r.get(k) for k in keep} for p, r in recs_new.items() if r["pattern"] in PATTERNS}
+    assert a_to_e == {p: {k: r.get(k) for k in keep} for p, r in recs_old.items()}
+    assert sum(r["pattern"] == "collapse" for r in recs_new.values()) == 3
+    # Off CAM_BACK (the body camera), images and LiDAR are byte-identical; the collapse images differ
+    # only in their truth file (the model side).
+    for p in sorted(new.rglob("*")):
+        rel = p.relative_to(new)
+        if p.is_file() and rel.parts[0] in ("samples", "sweeps") and "CAM_BACK__" not in rel.name:
+            assert p.read_bytes() == (old / rel).read_bytes(), rel

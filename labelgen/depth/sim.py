@@ -19,7 +19,14 @@ the model perceives it: the truth ``D`` for clean images; for images listed in
   also masks), false relief on the billboard (c), depth smeared along
   the blur direction with wrong streaks (d). These errors have no scale/shift component of their
   own (see :func:`labelgen.synthetic.inject.wrong_depth`), so a correct alignment still finds the
-  model's affine and the error shows in AbsRel / delta1, as a real model's structural error does.
+  model's affine and the error shows in AbsRel / delta1, as a real model's structural error does;
+* ``collapse``: on ``inject_mask`` (a patch holding 3-8 % of the LiDAR pixels) the model perceives a
+  far depth ``inject_depth`` (300-1500 m) and keeps it valid: grossly wrong leverage points that
+  collapse plain ROE (scale ~0.01, a flat label).
+
+The ego body (``ego_body`` records, :mod:`labelgen.synthetic.egobody`) needs nothing here: the
+model sees the body and returns its true depth, as a real model does, while the LiDAR paints the
+ground behind it onto the body.
 
 Everything is deterministic for a given seed and image path. The sim model works only on roots
 written by the synthetic generator; it is never a fallback for real data.
@@ -132,7 +139,7 @@ class SimModel:
         pat = rec.get("pattern") if rec is not None else None
         if pat == "a" and inject_mask is not None:
             mask &= ~inject_mask
-        elif pat in ("b", "c", "d"):
+        elif pat in ("b", "c", "d", "collapse"):
             if inject_mask is None or inject_depth is None:
                 raise DepthModelError(
                     f"{self.truth_dir}: the truth file of {item.image_path} (pattern {pat}) has no inject_mask / "

@@ -6,10 +6,18 @@ Output (``OUT/world/``): ``v1.0-mini/*.json``, ``samples/``, ``sweeps/``, ``maps
 plus ``truth/``: ``<image stem>.npz`` (``depth``: float32 camera z-depth in metres, 0 = sky; and
 ``inject_mask`` for injected images: the trailer of (a), the pixels the model gets wrong for (b)-(d);
 ``inject_depth`` for (b)-(d): the wrong depth the model perceives there; ``inject_invalid`` for (b):
-pixels the model masks), ``world.json`` (seed, parameters, per-scene
-ego trajectory) and ``injections.json`` (one record per injected image, where it finally landed:
-a (b)-(d) injection planned on a camera with too little LiDAR depth range is moved by the relocation
-rule of :mod:`labelgen.synthetic.inject` and records ``moved_from``). Keyframes are at 2 Hz,
+pixels the model masks; ``inject_mask`` / ``inject_depth`` of a ``collapse`` image: the patch where the
+model perceives a far depth, and that depth), ``egomask_<scene>_<camera>.png`` (the true ego-body
+region of a camera that sees the body, 255 = body; :mod:`labelgen.synthetic.egobody`), ``world.json``
+(seed, parameters, per-scene ego trajectory and ``ego_body``: its ego-frame shapes, paint and the
+cameras that see it) and ``injections.json`` (one record per image with a failure, where it finally
+landed: a (b)-(d) injection planned on a camera with too little LiDAR depth range is moved by the
+relocation rule of :mod:`labelgen.synthetic.inject` and records ``moved_from``). ``pattern`` is one
+of ``a``-``e``, ``collapse`` (far-depth model outliers, on images the (a)-(e) schedule left clean)
+or ``ego_body`` (an image of a camera that sees the body and has no other failure); every record of
+an image that shows the body also has ``ego_body`` (``mask_path``, ``image_share``,
+``lidar_pixels_on_body``, ``lidar_pixel_share``: the share of the image's projected LiDAR pixels
+that land on the body). Keyframes are at 2 Hz,
 with ``sweeps_between`` LiDAR sweeps between consecutive keyframes (``sample_data.prev/next``).
 The world is written to a temporary folder and renamed, so ``OUT/world`` is always complete.
 """
@@ -22,11 +30,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from labelgen.geometry import inv_T, project_points, remove_see_through, transform_points, zbuffer
 from labelgen.synthetic import inject as inj
 from labelgen.synthetic import scene as sc
+from labelgen.synthetic.egobody import EgoBody, body_mask, make_ego_body
 from labelgen.synthetic.lidar import cast_sweep, points_to_bin
 from labelgen.synthetic.render import encode_jpeg, render_camera
 from labelgen.synthetic.rig import CAMERA_CHANNELS, LIDAR_CHANNEL, make_cameras, make_lidar
@@ -63,6 +73,19 @@ def _sparse_depth(points_road: np.ndarray, T_road_cam: np.ndarray, cam) -> np.nd
     return remove_see_through(zbuffer(u, v, z, cam.width, cam.height))
 
 
+def body_mask_path(scene_name: str, channel: str) -> str:
+    """Where the true ego-body mask of a camera of a scene is written, relative to the world root."""
+    return f"truth/egomask_{scene_name}_{channel}.png"
+
+
+def encode_mask_png(mask: np.ndarray) -> bytes:
+    """A bool (H, W) mask as an 8-bit PNG (255 = inside)."""
+    ok, buf = cv2.imencode(".png", np.where(mask, 255, 0).astype(np.uint8))
+    if not ok:
+        raise RuntimeError("OpenCV could not encode a mask PNG")
+    return buf.tobytes()
+
+
 def generate_world(
     out_dir: str | Path,
     scenes: int = 2,
@@ -74,13 +97,17 @@ def generate_world(
     inject_share: float = 0.3,
     sweeps_between: int = 4,
     jpeg_quality: int = 95,
+    ego_body: bool | None = None,
+    collapse_share: float = 0.05,
 ) -> WorldInfo:
     """Write a synthetic nuScenes-layout dataset with ground truth under ``out_dir/world``.
 
     ``scenes`` scenes of ``samples`` 2 Hz keyframes each, six cameras of ``width`` x ``height``
     and a 32-beam LiDAR (``sweeps_between`` intermediate sweeps between keyframes). With
-    ``inject``, a share ``inject_share`` of the images gets one failure pattern (a)-(e) each.
-    Same arguments give the same bytes. An existing ``out_dir/world`` written by this function is
+    ``inject``, a share ``inject_share`` of the images gets one failure pattern (a)-(e) each, and a
+    share ``collapse_share`` of the remaining images far-depth model outliers (pattern ``collapse``);
+    ``ego_body`` (default: ``inject``) puts the ego vehicle's body into ``CAM_BACK``
+    (:mod:`labelgen.synthetic.egobody`). Same arguments give the same bytes. An existing ``out_dir/world`` written by this function is
     replaced; any other existing folder there is an error.
     """
     t_start = time.perf_counter()
@@ -103,6 +130,8 @@ def generate_world(
     tmp.mkdir(parents=True)
 
     plan = inj.plan_injections(seed, scenes, samples, inject_share) if inject else []
+    n_collapse = inj.collapse_counts(seed, scenes, samples, collapse_share) if inject else [0] * scenes
+    with_body = inject if ego_body is None else bool(ego_body)
     writer = NuScenesWriter(tmp, seed, VERSION)
     writer.sensor(LIDAR_CHANNEL, "lidar")
     for ch in CAMERA_CHANNELS:
@@ -119,6 +148,8 @@ def generate_world(
             "inject_share": inject_share,
             "sweeps_between": sweeps_between,
             "jpeg_quality": jpeg_quality,
+            "ego_body": with_body,
+            "collapse_share": collapse_share,
             "keyframe_interval_us": KEYFRAME_INTERVAL_US,
             "version": VERSION,
         },
@@ -139,6 +170,8 @@ def generate_world(
             jpeg_quality,
             [p for p in plan if p.scene == s],
             injections,
+            with_body,
+            n_collapse[s],
         )
         world_json["scenes"].append(info)
         log_tokens.append(info["log_token"])
@@ -175,6 +208,8 @@ def _generate_scene(
     jpeg_quality: int,
     plan: list[inj.PlannedInjection],
     injections: list[dict],
+    with_body: bool = False,
+    n_collapse: int = 0,
 ) -> dict:
     name = f"synth-{s:04d}"
     rng = _seq(seed, s, 1)
@@ -182,6 +217,25 @@ def _generate_scene(
     world = sc.build_world(scene_seed, (samples - 1) * 0.5 + 0.5)
     cams = make_cameras(width, height, rng)
     lidar = make_lidar(rng)
+    # The ego body is part of the rig: its own seeded stream, so the other draws are unchanged.
+    body: EgoBody | None = make_ego_body(cams, _seq(seed, s, 7)) if with_body else None
+    body_masks = {}
+    if body is not None:
+        for c in cams:
+            m = body_mask(body, c.K, c.T_ego_cam, width, height)
+            if m.any():
+                body_masks[c.channel] = m
+
+    def visible(ci: int, lidar_depth: np.ndarray) -> np.ndarray:
+        """The camera's LiDAR depth image without the pixels on the ego body (what labelgen keeps
+        with self-masking on); the (a)-(e) and collapse injections are built and judged on it."""
+        m = body_masks.get(cams[ci].channel)
+        if m is None:
+            return lidar_depth
+        out = lidar_depth.copy()
+        out[m] = 0.0
+        return out
+
     t0_us = BASE_TIMESTAMP_US + s * 1_000_000_000 + int(rng.integers(0, 1000)) * 1000
     key_us = [t0_us + k * KEYFRAME_INTERVAL_US + int(rng.integers(-800, 800)) for k in range(samples)]
     cam_us = [[t - c.offset_us + int(rng.integers(-200, 200)) for c in cams] for t in key_us]
@@ -265,7 +319,9 @@ def _generate_scene(
         views: dict[int, np.ndarray] = {}
 
         def share(obj: int) -> float:
-            sh, views[obj] = inj.lidar_object_view(world, lidar, T_rl_key, tsec(t_key), cams[ci], T_rc, obj)
+            sh, views[obj] = inj.lidar_object_view(
+                world, lidar, T_rl_key, tsec(t_key), cams[ci], T_rc, obj, body_masks.get(cams[ci].channel)
+            )
             return sh
 
         obj, params = inj.place_verified_occluder(world, pattern, T_rc, tsec(cam_us[k][ci]), half_fov, share)
@@ -290,7 +346,7 @@ def _generate_scene(
                     # the written image's model error is recomputed on the written keyframe sweep.
                     t_us = cam_us[k][ci]
                     T_rc = T_road_ego(t_us) @ cams[ci].T_ego_cam
-                    r = render_camera(world, cams[ci], T_rc, tsec(t_us), _seq(seed, s, 3, k, ci))
+                    r = render_camera(world, cams[ci], T_rc, tsec(t_us), _seq(seed, s, 3, k, ci), body)
                     ok = info["balanced"] = bool(
                         failure_side("c", k, ci, r, view, r.object_id == obj)[1]["model_error"]["balanced"]
                     )
@@ -390,7 +446,7 @@ def _generate_scene(
         if (k, ci) not in renders:
             t_us = cam_us[k][ci]
             T_rc = T_road_ego(t_us) @ cams[ci].T_ego_cam
-            renders[(k, ci)] = render_camera(world, cams[ci], T_rc, tsec(t_us), _seq(seed, s, 3, k, ci))
+            renders[(k, ci)] = render_camera(world, cams[ci], T_rc, tsec(t_us), _seq(seed, s, 3, k, ci), body)
         return renders[(k, ci)]
 
     judged_side: dict[tuple[int, str, str], tuple] = {}
@@ -399,7 +455,7 @@ def _generate_scene(
         _s, k, ch = slot
         ci = CAMERA_CHANNELS.index(ch)
         T_rc = T_road_ego(cam_us[k][ci]) @ cams[ci].T_ego_cam
-        lidar_depth = _sparse_depth(key_points(k), T_rc, cams[ci])
+        lidar_depth = visible(ci, _sparse_depth(key_points(k), T_rc, cams[ci]))
         ratio = inj.lidar_depth_ratio(lidar_depth)
         if ratio < inj.MIN_DEPTH_RATIO:
             return False, {"lidar_depth_ratio": ratio}
@@ -413,6 +469,9 @@ def _generate_scene(
             judge = lambda slot, pat=p.pattern: judge_bd(slot, pat)  # noqa: E731
             settle(p, *inj.relocate((s, p.frame, p.channel), p.pattern, taken, slots, judge))
     by_image = {(k, ch): pat for (_s, k, ch), pat in taken.items()}
+    # Far-depth model outliers go to images the (a)-(e) schedule left clean.
+    for slot in inj.collapse_slots(seed, s, samples, n_collapse, set(by_image)):
+        by_image[slot] = inj.COLLAPSE_PATTERN
 
     # LiDAR blobs and sample_data.
     lidar_records = []
@@ -454,10 +513,14 @@ def _generate_scene(
             rel = image_rel(k, ci)
             arrays = {"depth": r.depth}
             pattern = by_image.get((k, cam.channel))
+            body_px = body_masks.get(cam.channel)
+            if pattern is None and body_px is not None:
+                pattern = "ego_body"
             if pattern is not None:
                 rec = {"image_path": rel, "pattern": pattern, "scene": name, "frame_index": k, "camera": cam.channel}
                 rec.update(relocation.get((k, cam.channel), {}))
-                lidar_depth = _sparse_depth(key_pts_road, T_rc, cam)
+                seen_lidar = _sparse_depth(key_pts_road, T_rc, cam)
+                lidar_depth = visible(ci, seen_lidar)
                 lidar_px = lidar_depth > 0
                 if pattern in ("a", "c"):
                     obj, params = occluder[(k, cam.channel)]
@@ -476,6 +539,19 @@ def _generate_scene(
                 elif pattern == "e":
                     rec.update(e_records[(k, cam.channel)])
                     rec["lidar_points_in_image"] = int(lidar_px.sum())
+                elif pattern == inj.COLLAPSE_PATTERN:
+                    region, seen, err = inj.far_depth_outliers(r.depth, lidar_depth, _seq(seed, s, 8, k, ci), body_px)
+                    arrays.update(inject_mask=region, inject_depth=seen)
+                    rec["model_error"] = err
+                    rec["lidar_pixel_share"] = err["region_lidar_share"]
+                if body_px is not None:
+                    on_body = int(((seen_lidar > 0) & body_px).sum())
+                    rec["ego_body"] = {
+                        "mask_path": body_mask_path(name, cam.channel),
+                        "image_share": float(body_px.mean()),
+                        "lidar_pixels_on_body": on_body,
+                        "lidar_pixel_share": on_body / max(1, int((seen_lidar > 0).sum())),
+                    }
                 injections.append(rec)
             writer.blob(rel, encode_jpeg(rgb, jpeg_quality))
             write_npz(truth_dir / f"{Path(rel).name[: -len('.jpg')]}.npz", **arrays)
@@ -510,6 +586,14 @@ def _generate_scene(
         )
     for recs in cam_records:
         writer.sample_data_chain(recs)
+    body_json = None
+    if body is not None:
+        body_json = body.to_json()
+        body_json["cameras"] = {}
+        for ch, m in body_masks.items():
+            rel_mask = body_mask_path(name, ch)
+            writer.blob(rel_mask, encode_mask_png(m))
+            body_json["cameras"][ch] = {"mask_path": rel_mask, "image_share": float(m.mean())}
     scene_tok = writer.scene(name, log_tok, sample_tokens, f"labelgen synthetic street, seed {seed}, scene {s}")
     writer.samples(scene_tok, sample_tokens, key_us)
     return {
@@ -522,5 +606,6 @@ def _generate_scene(
         "T_world_road": [float(v) for v in world.T_world_road.ravel()],
         "primitives": int(world.prims.count),
         "lidar_sweeps": len(lidar_times),
+        "ego_body": body_json,
         "frames": frames_json,
     }

@@ -5,7 +5,8 @@ Public: :data:`PATTERNS`, :class:`PlannedInjection`, :func:`plan_injections`, :f
 :func:`apply_motion_blur`, :func:`clipped_share`, :func:`keep_patch_mask`, :func:`patch_region`,
 :func:`streak_region`, :func:`fit_weighted_l1`, :func:`identity_is_optimal`, :func:`wrong_depth`,
 :func:`lidar_object_view`, :func:`lidar_depth_ratio`, :func:`slot_is_free`, :func:`relocation_slots`,
-:func:`relocate`, :data:`MIN_DEPTH_RATIO`.
+:func:`relocate`, :data:`MIN_DEPTH_RATIO`, :func:`collapse_counts`, :func:`collapse_slots`,
+:func:`far_depth_outliers`, :data:`COLLAPSE_PATTERN`.
 
 The five DVGT failure patterns, each made detectable by the filter's per-image metrics:
 
@@ -22,6 +23,18 @@ The five DVGT failure patterns, each made detectable by the filter's per-image m
   and wrong on streaks along it holding 55-70 % of the LiDAR pixels;
 * (e) the LiDAR points that project into the camera removed except in a small patch -> few
   points and tiny uv spread.
+
+Beyond (a)-(e), two failure classes that DVGT's patterns do not name:
+
+* ``collapse``: far-depth model outliers (:func:`far_depth_outliers`): on a patch holding 3-8 % of
+  the image's LiDAR pixels the model perceives 300-1500 m; plain ROE fits those leverage points and
+  its scale collapses to ~0.01 (the label becomes a flat plane). Images are chosen per scene among
+  those the (a)-(e) schedule left clean (:func:`collapse_counts`, :func:`collapse_slots`), so the
+  (a)-(e) schedule is unchanged;
+* ``ego_body``: the ego vehicle's body in ``CAM_BACK`` (:mod:`labelgen.synthetic.egobody`), on every
+  image of that camera; no schedule (it is part of the rig). The (a)-(e) and collapse injections of
+  that camera are built and judged on its LiDAR outside the body (what labelgen projects with
+  self-masking on, :mod:`labelgen.selfmask`).
 
 (a) and (c) add primitives that exist only around that camera's timestamp (+-0.2 s, less than
 the 0.5 s between keyframes, so no other keyframe sees them and the ego never drives into them);
@@ -101,6 +114,10 @@ __all__ = [
     "relocation_slots",
     "relocate",
     "MIN_DEPTH_RATIO",
+    "collapse_counts",
+    "collapse_slots",
+    "far_depth_outliers",
+    "COLLAPSE_PATTERN",
 ]
 
 PATTERNS = ("a", "b", "c", "d", "e")
@@ -318,9 +335,12 @@ def lidar_object_view(
     cam: CameraSpec,
     T_road_cam: np.ndarray,
     obj: int,
+    exclude: np.ndarray | None = None,
 ) -> tuple[float, np.ndarray]:
     """:func:`lidar_object_share` and the camera's LiDAR depth image of that cast (float32, 0 = none,
-    z-buffered and see-through removed), so that the placement can also be judged by its depth range."""
+    z-buffered and see-through removed), so that the placement can also be judged by its depth range.
+    ``exclude`` (H, W bool): pixels whose LiDAR labelgen drops (the ego body, self-masked), left out of
+    both the share and the image."""
     dirs_r = lidar_ray_dirs(lidar, 0.0) @ T_road_lidar[:3, :3].T
     origin = T_road_lidar[:3, 3]
     hits = sc.cast_rays(
@@ -333,6 +353,8 @@ def lidar_object_view(
     mine = hits.object_id[ok][idx] == obj
     only = zbuffer(u[mine], v[mine], z[mine], cam.width, cam.height)
     kept_depth = remove_see_through(full)
+    if exclude is not None:
+        kept_depth[exclude] = 0.0
     kept = kept_depth > 0
     # A pixel belongs to the object when the object's nearest return is the pixel's nearest return.
     won = kept & (only > 0) & (only == full)
@@ -708,3 +730,99 @@ def wrong_depth(
         a, b = fit_weighted_l1(np.where(region, seen, depth)[lid_px], l_all)
         info["image_fit"] = [float(a), float(b)]
     return region, seen.astype(np.float32), invalid, info
+
+
+# --- far-depth model outliers ("collapse") -------------------------------------------------------
+
+# Share of an image's LiDAR pixels on which the model perceives a far depth, and that depth (m).
+COLLAPSE_LIDAR_SHARE = (0.03, 0.08)
+COLLAPSE_DEPTH_M = (300.0, 1500.0)
+# The plain weighted-L1 fit of the whole image must end below this scale (the model's own scale is
+# 0.8-1.2): a collapsed alignment, whose label is a near-flat plane at about the median LiDAR depth.
+COLLAPSE_MAX_SCALE = 0.05
+COLLAPSE_PATTERN = "collapse"
+
+
+def collapse_counts(seed: int, n_scenes: int, n_samples: int, share: float) -> list[int]:
+    """How many images of each scene get far-depth outliers: ``round(share * images)`` in all, on
+    images drawn uniformly (seeded); the slots themselves are chosen per scene by
+    :func:`collapse_slots` among the images that the (a)-(e) schedule left clean."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"collapse_share must be in [0, 1], got {share}")
+    n_img = n_scenes * n_samples * len(CAMERA_CHANNELS)
+    n = int(round(share * n_img))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xC011A])) if n else None
+    counts = [0] * n_scenes
+    for i in rng.permutation(n_img)[:n] if rng is not None else []:
+        counts[int(i) // (n_samples * len(CAMERA_CHANNELS))] += 1
+    return counts
+
+
+def collapse_slots(seed: int, scene: int, n_samples: int, count: int, taken) -> list[tuple[int, str]]:
+    """``count`` (keyframe, camera) slots of a scene for far-depth outliers, in a seeded order, among
+    those not in ``taken`` (the images with an (a)-(e) failure, where they finally landed): one
+    failure per image, and the (a)-(e) schedule is left exactly as it was."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xC011B, scene]))
+    slots = [(k, c) for k in range(n_samples) for c in CAMERA_CHANNELS]
+    free = [slots[i] for i in rng.permutation(len(slots)) if slots[i] not in taken]
+    return sorted(free[:count], key=lambda sl: (sl[0], CAMERA_CHANNELS.index(sl[1])))
+
+
+def far_depth_outliers(
+    depth: np.ndarray, lidar_depth: np.ndarray, rng: np.random.Generator, exclude: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The model side of the collapse pattern: ``(region, seen_depth, info)``.
+
+    A patch of the scene (an ellipse around a random LiDAR pixel, grown until it holds a share drawn
+    from ``COLLAPSE_LIDAR_SHARE`` of the image's LiDAR pixels) where the model perceives a far depth
+    (drawn from ``COLLAPSE_DEPTH_M``, with a smooth +-10 % variation), as a model does that reads a
+    bright wall or a window as sky at the far plane but keeps it valid. ``lidar_depth`` is the
+    camera's LiDAR depth image as labelgen sees it; ``exclude`` marks pixels never chosen (the ego
+    body). The grossly wrong far depths are leverage points of the weighted-L1 fit
+    ``min sum |s d + t - l| / l``: fitting them costs the clean pixels less than leaving them, so plain
+    ROE's scale goes to ~``l / d_far`` (about 0.01) and the label becomes a near-flat plane. The region
+    grows (up to twice the drawn share, never beyond ``COLLAPSE_LIDAR_SHARE[1]``) until the independent
+    fit of :func:`fit_weighted_l1` falls below ``COLLAPSE_MAX_SCALE``; ``info`` records the share, the
+    far depth, that fit and ``collapsed``."""
+    h, w = depth.shape
+    valid = depth > 0
+    if exclude is not None:
+        valid &= ~exclude
+    lid = (lidar_depth > 0) & valid
+    n_lid = int(lid.sum())
+    share = float(rng.uniform(*COLLAPSE_LIDAR_SHARE))
+    far = float(rng.uniform(*COLLAPSE_DEPTH_M))
+    aspect = float(rng.uniform(0.6, 1.6))
+    ys, xs = np.nonzero(lid)
+    if n_lid < 10:
+        seen = np.zeros((h, w), np.float32)
+        return np.zeros((h, w), bool), seen, {"region_lidar_share": 0.0, "far_depth_m": far, "collapsed": False}
+    pick = int(rng.integers(n_lid))
+    cy, cx = float(ys[pick]), float(xs[pick])
+    yy, xx = np.mgrid[0:h, 0:w]
+    dist = np.hypot((xx - cx) / aspect, (yy - cy) * aspect)
+    seen_far = far * (1.0 + 0.1 * np.tanh(_smooth_noise((h, w), (4, 6), rng).astype(np.float64)))
+    d_lid = np.sort(dist[lid])
+    l_all = lidar_depth[lid].astype(np.float64)
+    info: dict = {"far_depth_m": far, "centre_px": [cx, cy], "aspect": aspect}
+    target = share
+    while True:
+        n_in = max(1, int(np.ceil(target * n_lid)))
+        radius = float(d_lid[min(n_in, n_lid) - 1])
+        region = valid & (dist <= radius)
+        x = np.where(region, seen_far, depth)[lid]
+        a, b = fit_weighted_l1(x, l_all)
+        got = float((region & lid).sum() / n_lid)
+        if a < COLLAPSE_MAX_SCALE or target >= min(2.0 * share, COLLAPSE_LIDAR_SHARE[1]):
+            break
+        target = min(target * 1.25, 2.0 * share, COLLAPSE_LIDAR_SHARE[1])
+    seen = np.where(region, seen_far, 0.0).astype(np.float32)
+    info.update(
+        region_lidar_share=got,
+        drawn_share=share,
+        radius_px=radius,
+        image_share=float(region.mean()),
+        expected_fit=[float(a), float(b)],
+        collapsed=bool(a < COLLAPSE_MAX_SCALE),
+    )
+    return region, seen, info

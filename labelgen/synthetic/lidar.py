@@ -19,7 +19,8 @@ from labelgen.synthetic.rig import LidarSpec, lidar_ray_dirs
 __all__ = ["cast_sweep", "points_to_bin", "REFLECTIVITY"]
 
 # Diffuse reflectivity per material id (lane paint and glass retro-reflect / specular: high / low).
-REFLECTIVITY = np.array([0.0, 0.12, 0.2, 0.3, 0.35, 0.4, 0.55, 0.05, 0.03, 0.6, 0.25, 0.3, 0.5, 0.45])
+# The last entry (the ego body) is never hit: the body is not part of the world the LiDAR is cast against.
+REFLECTIVITY = np.array([0.0, 0.12, 0.2, 0.3, 0.35, 0.4, 0.55, 0.05, 0.03, 0.6, 0.25, 0.3, 0.5, 0.45, 0.5])
 
 
 def cast_sweep(

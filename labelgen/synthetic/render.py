@@ -20,6 +20,7 @@ import numpy as np
 
 from labelgen.geometry import pixel_rays
 from labelgen.synthetic import scene as sc
+from labelgen.synthetic.egobody import EGO_OBJECT_ID, EgoBody, cast_body
 from labelgen.synthetic.rig import CameraSpec
 
 __all__ = ["CameraRender", "render_camera", "value_noise", "shade", "encode_jpeg"]
@@ -76,8 +77,9 @@ def _face_coords(local: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.
     return np.where(top, local[:, 0], horiz), np.where(top, local[:, 1], local[:, 2])
 
 
-def _albedo(h: sc.Hits, prims: sc.Primitives, seed: int) -> np.ndarray:
-    """Base colour (N, 3) in [0, 1] of every hit from its material and texture coordinates."""
+def _albedo(h: sc.Hits, prims: sc.Primitives, seed: int, ego_colour=None) -> np.ndarray:
+    """Base colour (N, 3) in [0, 1] of every hit from its material and texture coordinates
+    (``ego_colour``: the paint of the ego body, :data:`~labelgen.synthetic.scene.MAT_EGO` hits)."""
     n = len(h.t)
     col = np.zeros((n, 3))
     m, p, loc = h.material, h.prim, h.local
@@ -175,6 +177,21 @@ def _albedo(h: sc.Hits, prims: sc.Primitives, seed: int) -> np.ndarray:
         # Fine print (12.5 cm cells): the image stays sharp even when the billboard is close.
         fine = 0.6 + 0.4 * (_hash(np.floor(a * 8.0), np.floor(b * 8.0), seed + 18) > 0.5)
         col[i] = np.stack([r, g, bb], axis=1) * fine[:, None]
+    i = sel(sc.MAT_EGO)
+    if len(i):
+        # The ego body (labelgen.synthetic.egobody): paint with fine flakes, a static sky reflection
+        # (brighter towards the lip), a dark rubber seal along the rim and a panel seam; all of it a
+        # function of the ego-frame point, so it is the same in every frame.
+        x, y = loc[i, 0], loc[i, 1]
+        paint = np.asarray(ego_colour if ego_colour is not None else (0.6, 0.6, 0.6), dtype=np.float64)
+        flakes = 0.94 + 0.12 * value_noise(x * 40.0, y * 40.0, seed + 19)
+        c = paint[None, :] * flakes[:, None]
+        c = c + 0.12 * np.clip(h.normal[i, 2], 0.0, 1.0)[:, None] * (0.5 + 0.5 * np.cos(3.0 * y))[:, None]
+        rim = h.normal[i, 2] < 0.55  # the steep edge of the lip
+        c[rim] = 0.07
+        seam = np.abs(np.mod(y + 0.05, 0.45) - 0.225) < 0.008
+        c[seam] *= 0.45
+        col[i] = c
     return np.clip(col, 0.0, 1.0)
 
 
@@ -185,14 +202,14 @@ def sky_colour(dirs_unit: np.ndarray) -> np.ndarray:
     return horizon * (1 - up) + zenith * up
 
 
-def shade(world: sc.World, hits: sc.Hits, dirs: np.ndarray) -> np.ndarray:
+def shade(world: sc.World, hits: sc.Hits, dirs: np.ndarray, ego_colour=None) -> np.ndarray:
     """Linear RGB (N, 3) in [0, 1]: textured albedo x (ambient + Lambert sun), haze with distance;
-    sky where there is no hit."""
+    sky where there is no hit (``ego_colour``: the paint of ego-body hits)."""
     unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
     out = sky_colour(unit)
     hit = np.isfinite(hits.t)
     if hit.any():
-        alb = _albedo(hits, world.prims, world.seed)[hit]
+        alb = _albedo(hits, world.prims, world.seed, ego_colour)[hit]
         lam = np.clip(hits.normal[hit] @ world.sun_dir, 0.0, 1.0)
         # Faces turned away from the camera are lit by sky light only; a small specular term on
         # glass gives windows some life.
@@ -206,13 +223,22 @@ def shade(world: sc.World, hits: sc.Hits, dirs: np.ndarray) -> np.ndarray:
 
 
 def render_camera(
-    world: sc.World, cam: CameraSpec, T_road_cam: np.ndarray, time_s: float, noise_rng: np.random.Generator
+    world: sc.World,
+    cam: CameraSpec,
+    T_road_cam: np.ndarray,
+    time_s: float,
+    noise_rng: np.random.Generator,
+    ego_body: EgoBody | None = None,
 ) -> CameraRender:
-    """Render one camera at scene time ``time_s`` with pose ``T_road_cam`` (4x4)."""
+    """Render one camera at scene time ``time_s`` with pose ``T_road_cam`` (4x4); ``ego_body``: the
+    ego vehicle's body (:mod:`labelgen.synthetic.egobody`), drawn where the camera sees it (object id
+    :data:`~labelgen.synthetic.egobody.EGO_OBJECT_ID`)."""
     rays_cam = pixel_rays(cam.K, cam.width, cam.height).reshape(-1, 3)
     dirs = rays_cam @ T_road_cam[:3, :3].T  # camera-z component stays 1 in the camera frame
     hits = sc.cast_rays(world, T_road_cam[:3, 3], dirs, time_s, grid=(cam.height, cam.width))
-    rgb = shade(world, hits, dirs)
+    if ego_body is not None:
+        _add_body(hits, ego_body, cam, T_road_cam, dirs)
+    rgb = shade(world, hits, dirs, None if ego_body is None else ego_body.colour)
     img = rgb * 255.0 + noise_rng.normal(0.0, 1.2, rgb.shape)
     img = np.clip(np.rint(img), 0, 255).astype(np.uint8).reshape(cam.height, cam.width, 3)
     depth = np.where(np.isfinite(hits.t), hits.t, 0.0).astype(np.float32).reshape(cam.height, cam.width)
@@ -222,6 +248,25 @@ def render_camera(
         object_id=hits.object_id.reshape(cam.height, cam.width),
         material=hits.material.reshape(cam.height, cam.width),
     )
+
+
+def _add_body(hits: sc.Hits, body: EgoBody, cam: CameraSpec, T_road_cam: np.ndarray, dirs: np.ndarray) -> None:
+    """Overwrite ``hits`` (in place) where the ego body is nearer than the world (it always is where
+    it is seen): depth, material, object id, road-frame point and normal, ego-frame texture point."""
+    bh = cast_body(body, cam.K, cam.T_ego_cam, cam.width, cam.height)
+    t = bh.t.reshape(-1)
+    on = np.flatnonzero(t < hits.t)
+    if not len(on):
+        return
+    R_road_ego = T_road_cam[:3, :3] @ cam.T_ego_cam[:3, :3].T
+    hits.t[on] = t[on]
+    hits.prim[on] = -1
+    hits.kind[on] = sc.KIND_ELL
+    hits.material[on] = sc.MAT_EGO
+    hits.object_id[on] = EGO_OBJECT_ID
+    hits.point[on] = T_road_cam[:3, 3] + t[on, None] * dirs[on]
+    hits.normal[on] = bh.normal.reshape(-1, 3)[on] @ R_road_ego.T
+    hits.local[on] = bh.point.reshape(-1, 3)[on]
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:

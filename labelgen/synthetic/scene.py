@@ -38,6 +38,7 @@ __all__ = [
 # Material ids (index into MATERIAL_NAMES). 0 = sky / no hit.
 MAT_SKY, MAT_ROAD, MAT_OFFROAD, MAT_SIDEWALK, MAT_KERB, MAT_FACADE, MAT_VEHICLE = 0, 1, 2, 3, 4, 5, 6
 MAT_GLASS, MAT_TYRE, MAT_POLE, MAT_TRUNK, MAT_FOLIAGE, MAT_TRAILER, MAT_BILLBOARD = 7, 8, 9, 10, 11, 12, 13
+MAT_EGO = 14  # the ego vehicle's own body (labelgen.synthetic.egobody); never in the world's primitives
 MATERIAL_NAMES = (
     "sky",
     "road",
@@ -53,6 +54,7 @@ MATERIAL_NAMES = (
     "foliage",
     "trailer",
     "billboard",
+    "ego_body",
 )
 
 KIND_NONE, KIND_GROUND, KIND_BOX, KIND_CYL, KIND_ELL, KIND_QUAD = 0, 1, 2, 3, 4, 5
