@@ -69,7 +69,9 @@ def _replace_shard(out: Path, scene: str, table: pa.Table) -> Path:
 
 
 class ExactAffineModel:
-    """Truth depth under a fixed affine (d = (truth - 0.7) / 1.15), valid where the truth is."""
+    """Truth depth under a fixed affine (d = (truth - 0.7) / 1.15), valid where the truth is farther
+    than 1 m (so d > 0; a surface nearer than that, e.g. the ego vehicle's own body in a rear
+    camera, is outside the mask and never enters the alignment)."""
 
     identity = {"backend": "test-exact-affine", "file": "none", "sha256": "0"}
     batch_size = 6
@@ -82,7 +84,7 @@ class ExactAffineModel:
         for item in inputs:
             truth = np.load(self.truth / f"{Path(item.image_path).stem}.npz")["depth"]
             out.append(
-                DepthOutput(depth=np.where(truth > 0, (truth - 0.7) / 1.15, 0).astype(np.float32), mask=truth > 0)
+                DepthOutput(depth=np.where(truth > 1.0, (truth - 0.7) / 1.15, 0).astype(np.float32), mask=truth > 1.0)
             )
         return out
 

@@ -267,7 +267,7 @@ EDITS: dict[str, tuple[Callable[..., None], str | None, str, str]] = {
     "verdict entry counts": (
         _move_one_acceptance,
         None,
-        r"verdicts entry of scene .* has accepted \d+, its record \S+ \d+",
+        r"verdicts entry of scene .* has accepted \d+, its record \(records/\S+\) says \d+",
         "differs from its record's",
     ),
     "row counts": (
