@@ -13,9 +13,11 @@ pixels every codec stores, see ``labelgen.manifests.codec``):
 * ``lidar``: the projected sparse LiDAR images of both worlds (``lidar_depth``).
 
 Codecs: those of ``output.depth_codec`` (png16, jpegls, jpegxl, log16, lerc) plus reference
-variants that are not options: ``png16-l6`` (zlib default level 6, no RLE strategy),
-``lerc-abs`` (LERC on metres with the png16 bound, max error 1/512 m) and ``log16-jls``
-(the log16 layout with a JPEG-LS payload instead of PNG).
+variants that are not options: ``png16-l6`` (zlib level 6, no RLE strategy), ``lerc-abs`` (LERC
+on metres with the png16 bound, max error 1/512 m), ``log16-jls`` (the log16 layout with a
+JPEG-LS payload instead of PNG), ``jpegxl-e3`` / ``jpegxl-e7`` (JPEG-XL lossless of the png16
+values at efforts 3 and 7) and ``logq-jxl`` (ln depth in fixed steps of 2e-3, i.e. relative
+error <= 0.1 %, as uint16 in JPEG-XL lossless at effort 1).
 
     .venv/bin/python bench/codec.py                       # all sets, best of 3 per image
     .venv/bin/python bench/codec.py --root PATH/TO/nuscenes --repeat 5
@@ -65,7 +67,7 @@ def _lerc_abs_decode(blob: bytes) -> np.ndarray:
     import imagecodecs
 
     d, mask = imagecodecs.lerc_decode(blob, masks=True)
-    return np.where(mask, d, 0).astype(np.float32)
+    return d.astype(np.float32) if mask is None else np.where(mask, d, 0).astype(np.float32)
 
 
 def _log16_jls(depth: np.ndarray, sparse: bool) -> bytes:
@@ -87,6 +89,37 @@ def _log16_jls_decode(blob: bytes) -> np.ndarray:
     return lut[q]
 
 
+def _jxl(effort: int) -> Encoder:
+    def enc(depth: np.ndarray, sparse: bool) -> bytes:
+        import imagecodecs
+
+        return bytes(imagecodecs.jpegxl_encode(C.quantise_depth256(depth), lossless=True, effort=effort))
+
+    return enc
+
+
+_LOGQ_STEP = 2e-3  # ln-depth step: relative error <= 1e-3 (0.1 %)
+_LOGQ_LO = math.log(0.5 / 256)
+
+
+def _logq_jxl(depth: np.ndarray, sparse: bool) -> bytes:
+    import imagecodecs
+
+    d, valid = C._valid(depth)
+    q = np.zeros(d.shape, np.uint16)
+    q[valid] = np.rint((np.log(d[valid].astype(np.float64)) - _LOGQ_LO) / _LOGQ_STEP).astype(np.uint16) + 1
+    return bytes(imagecodecs.jpegxl_encode(q, lossless=True, effort=1))
+
+
+def _logq_jxl_decode(blob: bytes) -> np.ndarray:
+    import imagecodecs
+
+    levels = int(math.log(65535 / 256 / math.exp(_LOGQ_LO)) / _LOGQ_STEP) + 2  # the q the encoder can write
+    lut = np.exp(_LOGQ_LO + np.arange(-1, levels, dtype=np.float64) * _LOGQ_STEP).astype(np.float32)
+    lut[0] = 0
+    return lut[imagecodecs.jpegxl_decode(blob)]
+
+
 def codecs(names: list[str] | None) -> dict[str, tuple[Encoder, Decoder, bool]]:
     """name -> (encode, decode, available)."""
     have_ic = C.codec_available("jpegls")
@@ -100,6 +133,9 @@ def codecs(names: list[str] | None) -> dict[str, tuple[Encoder, Decoder, bool]]:
     out["png16-l6"] = (_png_l6, C.decode_depth_png16, True)
     out["lerc-abs"] = (_lerc_abs, _lerc_abs_decode, have_ic)
     out["log16-jls"] = (_log16_jls, _log16_jls_decode, have_ic)
+    out["jpegxl-e3"] = (_jxl(3), lambda b: C.decode_depth(b, "jpegxl"), have_ic)
+    out["jpegxl-e7"] = (_jxl(7), lambda b: C.decode_depth(b, "jpegxl"), have_ic)
+    out["logq-jxl"] = (_logq_jxl, _logq_jxl_decode, have_ic)
     return {k: v for k, v in out.items() if not names or k in names}
 
 

@@ -34,6 +34,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "filter_quality": ("filter_quality.py", ["--workers", "2"], ["--quick"]),
     "reader": ("reader.py", ["--epochs", "5"], ["--scenes", "1", "--samples", "2", "--epochs", "1", "--workers", "0"]),
     "audit_scale": ("audit_scale.py", [], ["--rows", "240", "--rows-per-shard", "60"]),
+    "codec": ("codec.py", [], ["--quick"]),
 }
 
 
