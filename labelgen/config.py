@@ -30,8 +30,11 @@ else:  # pragma: no cover
 from labelgen.adapters import dataset_names
 from labelgen.errors import ConfigError
 from labelgen.geometry import ProjectionParams
-from labelgen.manifests.codec import CODECS
+from labelgen.manifests.codec import CODECS, SPARSE_CODEC
 from labelgen.thresholds import normalise_filter_config
+
+# Codecs of the lidar_depth column ([output] lidar_codec).
+LIDAR_CODECS = (SPARSE_CODEC, "png16")
 
 __all__ = [
     "Config",
@@ -83,6 +86,12 @@ class OutputConfig:
     # it changes the stored bytes, not the labels beyond the codec's documented error bound;
     # `labelgen upgrade OUT --depth-codec X` converts an existing build.
     depth_codec: str = "png16"
+    # Encoding of the `lidar_depth` blobs: "sparse-u16" (its pixels only, labelgen.manifests.sparse_codec)
+    # or "png16" (the dense image, as before). Not in the label hash, like depth_codec.
+    lidar_codec: str = "sparse-u16"
+    # Long side in pixels of the stored `depth` / `lidar_depth` (labelgen.resample); 0 = the image's own
+    # size. Alignment, metrics and verdicts stay at full resolution. In the label hash.
+    label_long_side: int = 0
 
 
 @dataclass
@@ -119,6 +128,12 @@ class Config:
             raise ConfigError("output.row_group_rows must be >= 1")
         if self.output.depth_codec not in CODECS:
             raise ConfigError(f"output.depth_codec must be one of {', '.join(CODECS)}, not {self.output.depth_codec!r}")
+        if self.output.lidar_codec not in LIDAR_CODECS:
+            raise ConfigError(
+                f"output.lidar_codec must be one of {', '.join(LIDAR_CODECS)}, not {self.output.lidar_codec!r}"
+            )
+        if self.output.label_long_side < 0:
+            raise ConfigError("output.label_long_side must be >= 0 (0 = full resolution)")
 
 
 def _merge_section(obj: Any, values: dict[str, Any], prefix: str) -> None:
@@ -209,9 +224,10 @@ def canonical_json(obj: Any) -> str:
 # input data). [filter] only decides verdicts; [model] batch_size and output.row_group_rows change
 # how the work is done or laid out, not what is stored; output.depth_codec changes the encoding of
 # the stored labels, not their values beyond the codec's error bound (recorded per column in the
-# shard metadata instead).
+# shard metadata instead; output.lidar_codec likewise). output.label_long_side changes the stored
+# labels' size, so it is hashed.
 LABEL_SECTIONS = ("projection", "lidar", "align")
-LABEL_OUTPUT_KEYS = ("embed_images",)
+LABEL_OUTPUT_KEYS = ("embed_images", "label_long_side")
 
 
 def label_config(cfg: Config) -> dict[str, Any]:

@@ -9,10 +9,15 @@ failure to enumerate the scene's frames fails the scene.
 
 The LiDAR of an image stays sparse from the projection kernel on (a
 :class:`~labelgen.geometry.SparseDepth`: ~0.3 % of a nuScenes image): alignment gathers the model
-depth at those pixels and the LiDAR metrics read only them. The dense LiDAR image is made once,
-for its PNG. The model is called through :func:`labelgen.depth.base.predict_checked` (batching,
-retries, output validation); what the config decides is resolved once per scene
-(:class:`SceneSettings`).
+depth at those pixels and the LiDAR metrics read only them, and it is stored as its pixels
+(``sparse-u16``, :mod:`labelgen.manifests.sparse_codec`; no dense LiDAR image is made). The model
+is called through :func:`labelgen.depth.base.predict_checked` (batching, retries, output
+validation); what the config decides is resolved once per scene (:class:`SceneSettings`).
+
+Stored size (``[output] label_long_side``, :mod:`labelgen.resample`): alignment, metrics and verdicts
+are computed at the image's full resolution; only what is stored -- the aligned depth and the LiDAR
+pixels -- is resampled to the label size, once, right before encoding, and each row records that
+size and its intrinsics (``label_width``, ``label_height``, ``K_label``).
 """
 
 from __future__ import annotations
@@ -36,8 +41,10 @@ from labelgen.config import Config
 from labelgen.depth.base import DepthInput, DepthModel, DepthModelError, DepthOutput, batch_key, predict_checked
 from labelgen.filters.metrics import compute_metrics
 from labelgen.geometry import ProjectionParams, SparseDepth, lidar_depth_sparse, sparse_depth_from_pixels
-from labelgen.manifests.codec import DEFAULT_CODEC, encode_depth, encode_depth_png16
-from labelgen.manifests.records import Alignment, ImageGeometry, ImageIdentity, ImageRecord, Metrics
+from labelgen.manifests.codec import DEFAULT_CODEC, SPARSE_CODEC, encode_depth, encode_depth_png16
+from labelgen.manifests.records import Alignment, ImageGeometry, ImageIdentity, ImageRecord, LabelGeometry, Metrics
+from labelgen.manifests.sparse_codec import encode_sparse
+from labelgen.resample import label_size, resample_depth, resample_sparse, scale_K
 from labelgen.types import Camera, Frame, Scene
 
 __all__ = [
@@ -79,6 +86,8 @@ class SceneSettings:
     align_min_points: int
     embed_images: bool
     depth_codec: str = DEFAULT_CODEC  # the dense label's codec (output.depth_codec)
+    lidar_codec: str = SPARSE_CODEC  # the LiDAR label's codec (output.lidar_codec)
+    label_long_side: int = 0  # stored label size (output.label_long_side; 0 = full resolution)
 
     @classmethod
     def from_config(cls, cfg: Config | SceneSettings) -> SceneSettings:
@@ -91,6 +100,8 @@ class SceneSettings:
             align_min_points=cfg.align.min_points,
             embed_images=bool(cfg.output.embed_images),
             depth_codec=cfg.output.depth_codec,
+            lidar_codec=cfg.output.lidar_codec,
+            label_long_side=int(cfg.output.label_long_side),
         )
 
 
@@ -109,7 +120,7 @@ class PendingImage:
     @property
     def lidar_depth(self) -> np.ndarray:
         """The dense (H, W) float32 LiDAR image (0 = none), made on each access; the pipeline itself
-        uses :attr:`lidar` (the dense image is made once, for the PNG)."""
+        uses :attr:`lidar` only (and stores it sparse)."""
         return self.lidar.to_dense()
 
 
@@ -125,7 +136,7 @@ def decode_image(data: bytes, camera: Camera) -> np.ndarray:
     return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
 
 
-def _base_record(scene: Scene, frame: Frame, camera: Camera) -> ImageRecord:
+def _base_record(scene: Scene, frame: Frame, camera: Camera, label_long_side: int = 0) -> ImageRecord:
     identity = ImageIdentity(
         dataset=scene.dataset,
         split=scene.split,
@@ -144,7 +155,11 @@ def _base_record(scene: Scene, frame: Frame, camera: Camera) -> ImageRecord:
         distortion=camera.distortion,
         frame_T_world_ego=_frame_pose(frame),
     )
-    return ImageRecord(identity=identity, geometry=geometry)
+    width, height = label_size(camera.width, camera.height, label_long_side)
+    with np.errstate(invalid="ignore", over="ignore"):  # a non-finite placeholder K stays non-finite
+        K_label = scale_K(camera.K, camera.width, camera.height, width, height)
+    label = LabelGeometry(label_width=width, label_height=height, K_label=K_label)
+    return ImageRecord(identity=identity, geometry=geometry, label_geometry=label)
 
 
 def _frame_pose(frame: Frame) -> Any:
@@ -195,7 +210,9 @@ def label_image(
     if not res.degenerate:
         aligned = np.where(output.mask, res.scale * output.depth + res.shift, 0.0).astype(np.float32)
         aligned[aligned <= 0] = 0.0
-        rec.depth = encode_depth(aligned, settings.depth_codec)
+        # Stored at the label size (resampled once, here); the metrics below stay at full resolution.
+        lg = rec.label_geometry
+        rec.depth = encode_depth(resample_depth(aligned, lg.label_width, lg.label_height), settings.depth_codec)
     fit = functools.partial(
         align.fit, method=settings.align_method, trunc=settings.align_trunc, min_points=settings.align_min_points
     )
@@ -234,7 +251,7 @@ def _prepare(
 ) -> PendingImage | ImageRecord:
     """Read and project one camera; returns a PendingImage, or a finished error record."""
     settings = SceneSettings.from_config(settings)
-    rec = _base_record(scene, frame, camera)
+    rec = _base_record(scene, frame, camera, settings.label_long_side)
     if camera.error:  # bad calibration/pose record: an error row (its geometry is the identity placeholder)
         rec.error = camera.error
         return rec
@@ -247,12 +264,21 @@ def _prepare(
     except Exception as exc:  # noqa: BLE001 - any failure of one image is recorded in its row
         rec.error = _message(exc, camera.image_path)
         return rec
-    lidar = project_lidar(points, camera, settings.projection)
-    with lidar.dense_scratch() as dense:  # the one dense LiDAR image, for its PNG
-        rec.lidar_depth = encode_depth_png16(dense, sparse=True)
+    lidar = project_lidar(points, camera, settings.projection)  # full resolution: alignment, metrics
+    rec.lidar_depth = encode_lidar(lidar, rec.label_geometry, settings.lidar_codec)
     if settings.embed_images:
         rec.image = bytes(data)
     return PendingImage(record=rec, image=image, lidar=lidar, camera=camera)
+
+
+def encode_lidar(lidar: SparseDepth, label: LabelGeometry, codec: str = SPARSE_CODEC) -> bytes:
+    """The ``lidar_depth`` blob: the LiDAR pixels re-projected to the label size (nearest return
+    wins, :func:`labelgen.resample.resample_sparse`), as ``sparse-u16`` (or the dense PNG-16)."""
+    stored = resample_sparse(lidar, label.label_width or lidar.width, label.label_height or lidar.height)
+    if codec == SPARSE_CODEC:
+        return encode_sparse(stored)
+    with stored.dense_scratch() as dense:
+        return encode_depth_png16(dense, sparse=True)
 
 
 def _message(exc: BaseException, path: str) -> str:

@@ -49,7 +49,12 @@ then filtered exactly. :attr:`LabelSet.stats` counts row groups and bytes actual
 Geometry (docs/schema.md states the same): pixel ``(i, j)`` covers ``[i, i+1) x [j, j+1)``;
 :meth:`LabelSet.point_map` unprojects every pixel at its centre ``(i + 0.5, j + 0.5)`` with the
 row's ``K`` and distortion (``labelgen.geometry.unproject_depth``), the exact inverse of the
-projection that made the labels. Frames: ``camera`` (OpenCV), ``ego`` (``T_ego_cam``), ``world``
+projection that made the labels. Labels are stored at ``label_width x label_height`` with intrinsics
+``K_label`` (``[output] label_long_side``, :mod:`labelgen.resample`; null columns: the image's own
+``width``, ``height``, ``K``): :meth:`LabelSet.decode_depth` / :meth:`LabelSet.decode_lidar` return
+that size and :meth:`LabelSet.point_map` unprojects with ``K_label`` (:func:`row_label_size`,
+:func:`row_K_label`). ``decode_lidar(row, sparse=True)`` gives the LiDAR pixels themselves
+(a :class:`~labelgen.geometry.SparseDepth`: ``rows``, ``cols``, ``depth``) without a dense image. Frames: ``camera`` (OpenCV), ``ego`` (``T_ego_cam``), ``world``
 (``T_world_ego`` at the camera timestamp) and ``reference``: the ego frame of the scene's first
 frame, i.e. the frame pose (column ``frame_T_world_ego``, the keyframe/LiDAR ego pose) of the
 smallest ``frame_index``. Shards without that pose (column absent or null, e.g. an adapter that does
@@ -76,7 +81,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from labelgen.errors import LabelgenError
-from labelgen.geometry import inv_T, unproject_depth
+from labelgen.geometry import SparseDepth, inv_T, unproject_depth
 from labelgen.manifests.codec import CodecError, CodecUnavailableError, decode_depth
 from labelgen.manifests.manifest import MANIFEST_NAME, load_manifest
 from labelgen.manifests.schema import (
@@ -89,6 +94,7 @@ from labelgen.manifests.schema import (
     verdict_schema,
 )
 from labelgen.manifests.shards import META_KEY, file_sha256, shard_name
+from labelgen.manifests.sparse_codec import decode_sparse, is_sparse_blob
 from labelgen.manifests.store import RECORDS_DIR, FolderSchemaError, check_schema, verdict_summary
 
 __all__ = [
@@ -103,6 +109,8 @@ __all__ = [
     "BLOB_COLUMNS",
     "row_K",
     "row_T",
+    "row_label_size",
+    "row_K_label",
     "geometry_finite",
     "manifest_problems",
 ]
@@ -233,6 +241,21 @@ class Row(Mapping[str, Any]):
 def row_K(row: Mapping[str, Any]) -> np.ndarray:
     """The row's intrinsics as a (3, 3) float64 array (stored row-major as 9 numbers)."""
     return np.asarray(row["K"], dtype=np.float64).reshape(3, 3)
+
+
+def row_label_size(row: Mapping[str, Any]) -> tuple[int, int]:
+    """``(width, height)`` of the row's stored ``depth`` / ``lidar_depth``: ``label_width`` x
+    ``label_height``, or the image's size where those are null (full-resolution labels)."""
+    width, height = row.get("label_width"), row.get("label_height")
+    if width is None or height is None:
+        return int(row["width"]), int(row["height"])
+    return int(width), int(height)
+
+
+def row_K_label(row: Mapping[str, Any]) -> np.ndarray:
+    """(3, 3) float64 intrinsics of the row's stored labels: ``K_label``, else ``K``."""
+    K = row.get("K_label")
+    return row_K(row) if K is None else np.asarray(K, dtype=np.float64).reshape(3, 3)
 
 
 def row_T(row: Mapping[str, Any], column: str) -> np.ndarray:
@@ -763,9 +786,30 @@ class LabelSet:
         """
         return self._decode(row, "depth")
 
-    def decode_lidar(self, row: Mapping[str, Any]) -> np.ndarray:
-        """The projected sparse LiDAR depth of ``row``: (H, W) float32 metres, 0 = none."""
-        return self._decode(row, "lidar_depth")
+    def decode_lidar(self, row: Mapping[str, Any], sparse: bool = False) -> np.ndarray | SparseDepth:
+        """The projected LiDAR depth of ``row`` at the stored size (:func:`row_label_size`): (H, W)
+        float32 metres, 0 = none; with ``sparse=True`` its pixels instead, a
+        :class:`~labelgen.geometry.SparseDepth` (``rows``, ``cols``: int64 pixel coordinates, ``depth``:
+        float32 metres, ``lin``: flat indices ``row * W + col``, sorted), made without the dense image.
+        Both forms read ``sparse-u16`` blobs and the PNG-16 LiDAR images of older builds."""
+        if not sparse:
+            return self._decode(row, "lidar_depth")
+        blob = row["lidar_depth"]
+        if blob is not None and is_sparse_blob(blob):
+            where = (
+                f"{getattr(row, 'shard', self.out)}: scene {row['scene']} frame {row['frame_index']} {row['camera']}"
+            )
+            try:
+                pixels = decode_sparse(blob)
+            except CodecError as exc:
+                raise ReaderError(f"{where}: lidar_depth does not decode ({exc}); rebuild the scene") from None
+            width, height = row_label_size(row)
+            if (pixels.width, pixels.height) != (width, height):
+                raise ReaderError(
+                    f"{where}: lidar_depth is {pixels.width}x{pixels.height} but the row says {width}x{height}"
+                )
+            return pixels
+        return SparseDepth.from_dense(self._decode(row, "lidar_depth"))
 
     def _decode(self, row: Mapping[str, Any], column: str) -> np.ndarray:
         blob = row[column]
@@ -779,9 +823,10 @@ class LabelSet:
             raise ReaderError(f"{where}: {exc}") from None
         except CodecError as exc:
             raise ReaderError(f"{where}: {column} does not decode ({exc}); rebuild the scene") from None
-        if depth.shape != (row["height"], row["width"]):
+        width, height = row_label_size(row)
+        if depth.shape != (height, width):
             raise ReaderError(
-                f"{where}: {column} is {depth.shape[::-1]} but the row says {row['width']}x{row['height']}"
+                f"{where}: {column} is {depth.shape[1]}x{depth.shape[0]} but the row says {width}x{height}"
             )
         return depth
 
@@ -915,13 +960,14 @@ class LabelSet:
         self, row: Mapping[str, Any], frame: str = "camera", source: str = "depth", depth: np.ndarray | None = None
     ) -> np.ndarray:
         """(H, W, 3) float64 points of every pixel of the row's label in ``frame``; NaN where no depth.
+        (H, W) is the stored label size (:func:`row_label_size`), unprojected with ``K_label``.
 
         A row whose geometry is not finite (:func:`geometry_finite`: ``K``, ``T_ego_cam``,
         ``T_world_ego``, ``frame_T_world_ego``, distortion) gives NaN everywhere, and so does any
         pixel whose point is not finite (a non-finite reference pose): NaN means "no point".
 
         ``source`` is ``"depth"`` (the dense label) or ``"lidar_depth"``; ``depth`` overrides both
-        (an (H, W) z-depth of this camera). Pixel centres and the row's distortion are used, so
+        (a z-depth of this camera at the label size, or at the image size: then ``K``). Pixel centres and the row's distortion are used, so
         projecting the camera-frame points with ``K`` lands exactly on the pixel centres.
         """
         if depth is None:
@@ -934,7 +980,9 @@ class LabelSet:
             # A non-finite K or pose places no point anywhere: every pixel is "no depth".
             return np.full((*depth.shape, 3), np.nan)
         T = self.T_frame_cam(row, frame)
-        pts = unproject_depth(depth, row_K(row), _distortion(row))
+        width, height = row_label_size(row)
+        K = row_K_label(row) if depth.shape == (height, width) else row_K(row)
+        pts = unproject_depth(depth, K, _distortion(row))
         if frame != "camera":
             # cv2.transform: one C pass over (N, 3) float64; numpy's thin matmul is several times slower.
             pts = cv2.transform(pts.reshape(-1, 1, 3), np.ascontiguousarray(T[:3, :4])).reshape(pts.shape)
@@ -1227,12 +1275,20 @@ def manifest_problems(manifest: Mapping[str, Any], out: str | Path = "OUT") -> l
 
 def geometry_finite(row: Mapping[str, Any]) -> bool:
     """Whether the row's geometry can place points: ``K`` (positive focal lengths), ``distortion``,
-    ``T_ego_cam``, ``T_world_ego`` and ``frame_T_world_ego`` (where set) are all finite numbers of
+    ``T_ego_cam``, ``T_world_ego``, ``frame_T_world_ego`` and ``K_label`` (where set; positive focal
+    lengths) are all finite numbers of
     the schema's lengths. Readers give no valid point for a row where this is False."""
-    for name, n in (("K", 9), ("T_ego_cam", 16), ("T_world_ego", 16), ("frame_T_world_ego", 16), ("distortion", 0)):
+    for name, n in (
+        ("K", 9),
+        ("K_label", 9),
+        ("T_ego_cam", 16),
+        ("T_world_ego", 16),
+        ("frame_T_world_ego", 16),
+        ("distortion", 0),
+    ):
         value = row.get(name)
         if value is None:
-            if name in ("frame_T_world_ego", "distortion"):
+            if name in ("K_label", "frame_T_world_ego", "distortion"):
                 continue
             return False
         try:
@@ -1242,4 +1298,9 @@ def geometry_finite(row: Mapping[str, Any]) -> bool:
         if (n and a.size != n) or not np.isfinite(a).all():
             return False
     K = np.asarray(row["K"], dtype=np.float64)
+    K_label = row.get("K_label")
+    if K_label is not None:
+        K_label = np.asarray(K_label, dtype=np.float64)
+        if not (K_label[0] > 0 and K_label[4] > 0):
+            return False
     return bool(K[0] > 0 and K[4] > 0)

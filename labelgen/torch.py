@@ -61,7 +61,11 @@ Clip rules (all documented in docs/schema.md):
   unprojection with the scaled intrinsics. With the pixel convention ``[i, i+1)``, scaling the
   image by ``sx = W'/W`` maps ``u`` to ``u * sx``, hence ``fx' = fx sx``, ``cx' = cx sx`` (no
   half-pixel term), ``fy' = fy sy``, ``cy' = cy sy``; distortion coefficients are unchanged (they act
-  on normalised coordinates). Without ``size`` all N views must share one image size.
+  on normalised coordinates). Without ``size`` all N views must share one label size.
+* Labels are read at the size they were stored at (``label_width x label_height`` with ``K_label``,
+  ``[output] label_long_side``; the image size for full-resolution builds): without ``size`` that
+  is the clip's size (images are resized to it, labels used as stored); with a ``size`` that differs,
+  labels are resampled from the stored size as above, with ``K_label`` scaled.
 """
 
 from __future__ import annotations
@@ -78,12 +82,14 @@ import torch
 from torch.utils.data import Dataset
 
 from labelgen.geometry import inv_T, pixel_rays
-from labelgen.reader import LabelSet, ReaderError, geometry_finite
+from labelgen.reader import LabelSet, ReaderError, geometry_finite, row_K_label, row_label_size
+from labelgen.resample import resample_sparse
 
 __all__ = ["Clips", "scale_intrinsics", "resize_depth_nearest", "resize_sparse_depth"]
 
 _RAY_CACHE_ENTRIES = 32
-_GEOMETRY = ("K", "distortion", "T_ego_cam", "T_world_ego", "frame_T_world_ego")
+_GEOMETRY = ("K", "K_label", "distortion", "T_ego_cam", "T_world_ego", "frame_T_world_ego")
+_LABEL = ("width", "height", "K", "label_width", "label_height", "K_label")
 
 
 def scale_intrinsics(K: np.ndarray, width: int, height: int, new_width: int, new_height: int) -> np.ndarray:
@@ -127,11 +133,13 @@ class _View:
     """Everything about one clip image except its blobs (from the scene's non-blob columns)."""
 
     row: int  # row number in the scene table
-    K: np.ndarray
+    K: np.ndarray  # of the stored labels (K_label)
     distortion: np.ndarray | None
     T_world_cam: np.ndarray
-    width: int
+    width: int  # of the stored labels (label_width)
     height: int
+    image_width: int
+    image_height: int
     accepted: bool
     timestamp_us: int
     finite: bool  # the geometry can place points (reader.geometry_finite); False: no valid pixel
@@ -247,14 +255,18 @@ class Clips(Dataset):
                         T_world_cam = np.asarray(col["T_world_ego"][i], np.float64).reshape(4, 4) @ np.asarray(
                             col["T_ego_cam"][i], np.float64
                         ).reshape(4, 4)
+                    label = {name: col[name][i] for name in _LABEL if name in col}
+                    label_w, label_h = row_label_size(label)
                     per_frame.append(
                         _View(
                             row=i,
-                            K=np.asarray(col["K"][i], np.float64).reshape(3, 3),
+                            K=row_K_label(label),
                             distortion=None if not dist else np.asarray(dist, np.float64),
                             T_world_cam=T_world_cam,
-                            width=int(col["width"][i]),
-                            height=int(col["height"][i]),
+                            width=label_w,
+                            height=label_h,
+                            image_width=int(col["width"][i]),
+                            image_height=int(col["height"][i]),
                             accepted=bool(col["accepted"][i]),
                             timestamp_us=int(col["timestamp_us"][i]),
                             finite=geometry_finite({name: col[name][i] for name in _GEOMETRY if name in col}),
@@ -267,7 +279,7 @@ class Clips(Dataset):
                 continue
             if self.size is None and len({(v.height, v.width) for fr in views for v in fr}) > 1:
                 raise ReaderError(
-                    f"scene {scene}: cameras {', '.join(cams)} have different image sizes; pass size=(H, W) to Clips"
+                    f"scene {scene}: cameras {', '.join(cams)} have different label sizes; pass size=(H, W) to Clips"
                 )
             self._clips.append((scene, window, views, cams))
         if len(self._clips) == n_before:
@@ -299,13 +311,13 @@ class Clips(Dataset):
                 v = views[t][n]
                 row = rows[v.row]
                 img = self.labels.read_image(row)
-                if img.shape[:2] != (v.height, v.width):
+                if img.shape[:2] != (v.image_height, v.image_width):
                     raise ReaderError(
                         f"{self.labels.image_path(row) if row['image'] is None else 'embedded image'}: "
-                        f"{img.shape[1]}x{img.shape[0]} but the shard says {v.width}x{v.height}"
+                        f"{img.shape[1]}x{img.shape[0]} but the shard says {v.image_width}x{v.image_height}"
                     )
-                if (H, W) != (v.height, v.width):
-                    shrink = H * W < v.height * v.width
+                if (H, W) != (v.image_height, v.image_width):
+                    shrink = H * W < v.image_height * v.image_width
                     img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
                 images[t, n] = img.transpose(2, 0, 1)
                 K = scale_intrinsics(v.K, v.width, v.height, W, H)
@@ -317,7 +329,8 @@ class Clips(Dataset):
                 if dense[t, n]:
                     depth = resize_depth_nearest(self.labels.decode_depth(row), H, W)
                 else:
-                    depth = resize_sparse_depth(self.labels.decode_lidar(row), H, W)
+                    # the stored LiDAR pixels, re-projected if the clip's size differs (nearest return wins)
+                    depth = resample_sparse(self.labels.decode_lidar(row, sparse=True), W, H).to_dense()
                 ok = depth > 0
                 _points_in(points[t, n], self._ray_grid(K, v.distortion, W, H), depth, ok, T_ref_world @ v.T_world_cam)
                 valid[t, n] = ok

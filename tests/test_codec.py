@@ -210,7 +210,8 @@ def test_a_shard_without_codec_metadata_reads_as_png16(injected_demo_build, tmp_
     assert rows
     for row in rows[:3]:
         np.testing.assert_array_equal(labels.decode_depth(row), C.decode_depth_png16(row["depth"]))
-        np.testing.assert_array_equal(labels.decode_lidar(row), C.decode_depth_png16(row["lidar_depth"]))
+        # lidar_depth is sparse-u16 since that codec exists; its magic bytes say so without metadata
+        np.testing.assert_array_equal(labels.decode_lidar(row), C.decode_depth(row["lidar_depth"]))
 
 
 # --- config -----------------------------------------------------------------------------------------
@@ -305,7 +306,7 @@ def test_a_build_with_depth_codec_reads_back_within_the_bound(codec, world, png1
     out = tmp_path / codec
     _build(world, out, codec)
     metas = _shard_metas(out)
-    assert metas and all(m["codecs"] == {"depth": codec, "lidar_depth": "png16"} for m in metas)
+    assert metas and all(m["codecs"] == {"depth": codec, "lidar_depth": "sparse-u16"} for m in metas)
     assert all(m["codec"] == CODEC_IDS[codec] and m["config"]["output"]["depth_codec"] == codec for m in metas)
     # the codec is an encoding: same label hash as the png16 build of the same world
     assert {m["label_sha256"] for m in metas} == {m["label_sha256"] for m in _shard_metas(png16_build)}
@@ -333,7 +334,7 @@ def test_upgrade_transcodes_to_jpegls_without_a_model(world, png16_build, tmp_pa
     assert "transcoded the depth of" in result.output and "from png16 to jpegls" in result.output
     before = _shard_metas(png16_build)
     after = _shard_metas(out)
-    assert all(m["codecs"] == {"depth": "jpegls", "lidar_depth": "png16"} for m in after)
+    assert all(m["codecs"] == {"depth": "jpegls", "lidar_depth": "sparse-u16"} for m in after)
     assert all(m["transcoded_from"] == {"depth": "png16"} for m in after)
     assert [m["label_sha256"] for m in after] == [m["label_sha256"] for m in before]
     _check_against_png16(_labels_by_key(out), ref, "jpegls")  # lossless: the same values

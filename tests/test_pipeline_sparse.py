@@ -1,7 +1,7 @@
 """The pipeline on the sparse LiDAR form: alignment and metrics read the kernel's pixels only and
 give exactly what the dense formulation gives (random data, the synthetic world, the real nuScenes
-sample); the dense LiDAR image is made once per image, for its PNG; config is resolved once per
-scene; every model call goes through the one boundary (predict_checked)."""
+sample); no dense LiDAR image is made (it is stored as its pixels, sparse-u16); config is resolved
+once per scene; every model call goes through the one boundary (predict_checked)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, predic
 from labelgen.filters import metrics as M
 from labelgen.geometry import SparseDepth, lidar_depth_image, lidar_depth_sparse
 from labelgen.manifests.codec import encode_depth_png16
+from labelgen.manifests.sparse_codec import encode_sparse_dense
 from labelgen.pipeline import PendingImage, SceneSettings, _prepare, align_depth, iter_scene_rows, label_image
 
 NUSCENES = Path(__file__).parents[1] / ".." / "shared" / "data" / "real" / "nuscenes"
@@ -59,7 +60,7 @@ def dense_label(image, lidar_dense, out: DepthOutput, cfg: Config):
         depth_blob = encode_depth_png16(aligned)
     return (
         depth_blob,
-        encode_depth_png16(lidar_dense, sparse=True),
+        encode_sparse_dense(lidar_dense),
         res,
         dense_metrics(image, lidar_dense, out.mask, aligned),
     )
@@ -150,12 +151,13 @@ def test_pipeline_rows_equal_the_dense_formulation_byte_for_byte(world):
             assert rec.depth == depth_blob
             assert (rec.alignment.scale, rec.alignment.shift) == (res.scale, res.shift)
             assert rec.alignment.points == res.points and rec.alignment.degenerate == res.degenerate
-            assert rec.metrics.columns() == type(rec.metrics).from_mapping(metrics).columns()
+            got, want = rec.metrics.columns(), type(rec.metrics).from_mapping(metrics).columns()
+            assert {k: got[k] for k in metrics} == {k: want[k] for k in metrics}  # the dense reference's
             n += 1
     assert n == len(rows) == 12
 
 
-def test_pending_image_carries_the_sparse_lidar_and_the_dense_image_is_made_once(world, monkeypatch):
+def test_pending_image_carries_the_sparse_lidar_and_no_dense_image_is_made(world, monkeypatch):
     adapter, scene, model = world
     frame = next(iter(adapter.frames(scene.id)))
     points = np.asarray(frame.load_points(), np.float64)
@@ -181,8 +183,8 @@ def test_pending_image_carries_the_sparse_lidar_and_the_dense_image_is_made_once
     monkeypatch.setattr(ProjectionConfig, "params", counting("params", params))
     rows = list(iter_scene_rows(adapter, scene, model, Config()))
     assert all(r.error is None for r in rows)
-    # once per image, for the lidar_depth PNG (in a reused buffer); alignment and metrics never
-    assert calls["dense_scratch"] == len(rows) and calls["to_dense"] == 0
+    # never: lidar_depth is stored as its pixels (sparse-u16), alignment and metrics read them
+    assert calls["dense_scratch"] == 0 and calls["to_dense"] == 0
     assert calls["params"] == 1  # projection parameters resolved once per scene
 
 

@@ -44,7 +44,7 @@ from labelgen.geometry import inv_T, unproject_depth
 from labelgen.manifests.codec import CodecError, decode_depth
 from labelgen.manifests.schema import BLOB_COLUMNS, COLUMNS, METRIC_COLUMNS
 from labelgen.manifests.shards import shard_path
-from labelgen.reader import LabelSet, ReaderError
+from labelgen.reader import LabelSet, ReaderError, row_label_size
 
 __all__ = [
     "InspectError",
@@ -270,8 +270,10 @@ def render_overlays(
 
     ``row`` needs ``width``, ``height``, ``depth`` and ``lidar_depth``; ``image`` may be None.
     """
-    h, w = int(row["height"]), int(row["width"])
+    w, h = row_label_size(row)  # the stored size ([output] label_long_side)
     what = f"{row.get('scene')} frame {row.get('frame_index')} {row.get('camera')}"
+    if image is not None and image.shape[:2] != (h, w) and image.shape[:2] == (row["height"], row["width"]):
+        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
     lidar = _decode(row.get("lidar_depth"), f"lidar_depth of {what}")
     dense = _decode(row.get("depth"), f"depth of {what}")
     if image is None or image.shape[:2] != (h, w):
@@ -394,6 +396,7 @@ def frame_points(
     if frame is None:
         frame = first_frame(labels, scene)
     cols = ["scene", "frame_index", "camera", "width", "height", "K", "distortion", "T_ego_cam", "T_world_ego"]
+    cols += ["label_width", "label_height", "K_label"]
     rows = read_rows(labels, scene, frame=frame, columns=[*cols, "depth", "image_path", "image"])
     where = labels.shard_file(scene)
     if not rows:
@@ -408,7 +411,7 @@ def frame_points(
         depth = _decode(row.get("depth"), f"depth of {what}")
         if depth is None:  # rejected-as-degenerate or failed rows carry no dense label
             continue
-        K = _mat(row["K"], 3, f"{what} K")
+        K = _mat(row["K"] if row.get("K_label") is None else row["K_label"], 3, f"{what} K")
         dist = None if row.get("distortion") is None else np.asarray(row["distortion"], np.float64)
         T_ref_cam = (
             T_ref_world
@@ -419,6 +422,8 @@ def frame_points(
         pts_cam = unproject_depth(depth, K, dist)[valid]  # row-major order of the valid pixels
         xyz_parts.append(pts_cam @ T_ref_cam[:3, :3].T + T_ref_cam[:3, 3])
         image, _ = row_image(row, root)
+        if image is not None and image.shape[:2] != depth.shape:  # labels stored below the image size
+            image = cv2.resize(image, depth.shape[::-1], interpolation=cv2.INTER_AREA)
         if image is not None and image.shape[:2] == depth.shape:
             rgb_parts.append(image[valid])
         else:

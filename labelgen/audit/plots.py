@@ -133,7 +133,7 @@ def example_pngs(ex: Example, max_width: int = THUMB_WIDTH) -> tuple[dict[str, b
     """
     from labelgen.audit.inspect import InspectError, render_overlays
 
-    w = int(ex.row["width"])
+    w = int(ex.row.get("label_width") or ex.row["width"])  # overlays are drawn at the stored label size
     overlays, legend = render_overlays(ex.row, ex.image, dot_radius=max(1, round(1.5 * w / max_width)))
     out = {}
     for kind, img in overlays.items():

@@ -62,7 +62,7 @@ _DEPTH_BLOBS = ("depth", "lidar_depth")
 # At most this many bad blobs (or keys) are listed per file and column; the rest are counted.
 _MAX_LISTED = 5
 _COUNTS = ("accepted", "rejected", "errors")
-_GEOMETRY = ("K", "distortion", "T_ego_cam", "T_world_ego", "frame_T_world_ego")
+_GEOMETRY = ("K", "K_label", "distortion", "T_ego_cam", "T_world_ego", "frame_T_world_ego")
 
 
 @dataclass
@@ -411,7 +411,7 @@ def _verify_blobs(
     non_finite: list[str] = []
     row0 = 0
     for batch in batches:
-        wanted = (*_DEPTH_BLOBS, "image", "width", "height", *KEY, "error", *_GEOMETRY)
+        wanted = (*_DEPTH_BLOBS, "image", "width", "height", "label_width", "label_height", *KEY, "error", *_GEOMETRY)
         cols = {name: batch.column(name).to_pylist() for name in batch.schema.names if name in wanted}
         n = batch.num_rows
         keys.extend(zip(*(cols[k] for k in KEY)))
@@ -428,6 +428,8 @@ def _verify_blobs(
                     continue
                 where = _where(cols, k, row0)
                 h, w = cols.get("height", [None] * n)[k], cols.get("width", [None] * n)[k]
+                if name != "image" and cols.get("label_width", [None] * n)[k] is not None:  # stored size
+                    h, w = cols.get("label_height", [None] * n)[k], cols["label_width"][k]
                 if name == "image":
                     img = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
                     if img is None:

@@ -53,6 +53,7 @@ __all__ = [
     "CODECS",
     "DEFAULT_CODEC",
     "CODEC_IDS",
+    "SPARSE_CODEC",
     "DEPTH_SCALE",
     "MAX_DEPTH_M",
     "LERC_LOG_ERROR",
@@ -86,6 +87,9 @@ CODEC_IDS: dict[str, str] = {
     "lerc": "lerc-logdepth",
 }
 _BY_ID = {v: k for k, v in CODEC_IDS.items()}
+# The lidar_depth column's codec (labelgen.manifests.sparse_codec): the occupied pixels only. Not one
+# of CODECS (it is no choice for the dense depth), but every function here knows it.
+SPARSE_CODEC = "sparse-u16"
 _NEEDS_IMAGECODECS = frozenset({"jpegls", "jpegxl", "lerc"})
 
 LOG16_MAGIC = b"LGlog16\x00"
@@ -102,6 +106,7 @@ _BOUNDS: dict[str, tuple[float, float]] = {
     "jpegxl": (0.5 / DEPTH_SCALE, math.inf),
     "log16": (math.inf, 1e-4),
     "lerc": (math.inf, math.expm1(LERC_LOG_ERROR) + 1e-6),
+    SPARSE_CODEC: (0.5 / DEPTH_SCALE, math.inf),
 }
 
 
@@ -116,6 +121,8 @@ class CodecUnavailableError(CodecError):
 def canonical_codec(codec: str) -> str:
     """The short name of ``codec`` (a short name or a descriptive id)."""
     name = _BY_ID.get(codec, codec)
+    if name == SPARSE_CODEC:
+        return name
     if name not in CODECS:
         raise CodecError(f"unknown depth codec {codec!r}; known: {', '.join(CODECS)}")
     return name
@@ -161,7 +168,7 @@ def max_error(codec: str) -> tuple[float, float]:
 def codec_units(codec: str) -> str:
     """The ``units`` metadata entry of a depth column stored in ``codec``."""
     name = canonical_codec(codec)
-    if name in ("png16", "jpegls", "jpegxl"):
+    if name in ("png16", "jpegls", "jpegxl", SPARSE_CODEC):
         return f"m ({name}: value/256)"
     return f"m ({name}: see labelgen.manifests.codec)"
 
@@ -309,6 +316,10 @@ def encode_depth(depth_m: np.ndarray, codec: str = DEFAULT_CODEC, sparse: bool =
     name = canonical_codec(codec)
     if name == "png16":
         return encode_depth_png16(depth_m, sparse)
+    if name == SPARSE_CODEC:
+        from labelgen.manifests.sparse_codec import encode_sparse_dense
+
+        return encode_sparse_dense(depth_m)
     if name == "log16":
         return _encode_log16(depth_m, sparse)
     if name == "lerc":
@@ -325,6 +336,8 @@ def sniff_codec(blob: bytes | memoryview) -> str:
         return "log16"
     if head.startswith(LERC_MAGIC):
         return "lerc"
+    if head.startswith(b"LGspu16\x00"):  # labelgen.manifests.sparse_codec.SPARSE_MAGIC
+        return SPARSE_CODEC
     if head.startswith(b"\xff\xd8"):
         return "jpegls"
     if head.startswith(b"\xff\x0a") or head.startswith(_JXL_CONTAINER):
@@ -349,4 +362,8 @@ def decode_depth(blob: bytes, codec: str | None = None) -> np.ndarray:
         return _decode_log16(bytes(blob))
     if found == "lerc":
         return _decode_lerc(bytes(blob))
+    if found == SPARSE_CODEC:
+        from labelgen.manifests.sparse_codec import decode_sparse_dense
+
+        return decode_sparse_dense(blob)
     return _decode_u16(bytes(blob), found)

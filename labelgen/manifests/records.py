@@ -24,6 +24,7 @@ from labelgen.manifests.schema import KEY, LABEL_FIELDS, METRIC_NAMES, VERDICT_F
 __all__ = [
     "ImageIdentity",
     "ImageGeometry",
+    "LabelGeometry",
     "Alignment",
     "Metrics",
     "Verdict",
@@ -91,6 +92,23 @@ class ImageGeometry:
             "T_ego_cam": _flat(self.T_ego_cam, 16),
             "T_world_ego": _flat(self.T_world_ego, 16),
             "frame_T_world_ego": _flat(self.frame_T_world_ego, 16),
+        }
+
+
+@dataclass(frozen=True)
+class LabelGeometry:
+    """Size and intrinsics of the stored labels (``[output] label_long_side``; see
+    :mod:`labelgen.resample`); ``None`` = the image's own ``width``, ``height`` and ``K``."""
+
+    label_width: int | None = None
+    label_height: int | None = None
+    K_label: np.ndarray | None = None
+
+    def columns(self) -> dict[str, Any]:
+        return {
+            "label_width": None if self.label_width is None else int(self.label_width),
+            "label_height": None if self.label_height is None else int(self.label_height),
+            "K_label": _flat(self.K_label, 9),
         }
 
 
@@ -178,6 +196,7 @@ class ImageRecord:
     depth: bytes | None = None
     lidar_depth: bytes | None = None
     mask_source: str | None = None
+    label_geometry: LabelGeometry = field(default_factory=LabelGeometry)
     image: bytes | None = None
     alignment: Alignment = field(default_factory=Alignment)
     metrics: Metrics = field(default_factory=Metrics)
@@ -196,6 +215,7 @@ class ImageRecord:
             "depth": self.depth,
             "lidar_depth": self.lidar_depth,
             "mask_source": self.mask_source,
+            **self.label_geometry.columns(),
             **self.alignment.columns(),
             **self.metrics.columns(),
             "error": self.error,
@@ -231,6 +251,7 @@ _RECORD_FIELDS = (
     tuple(f.name for f in dataclasses.fields(ImageIdentity))
     + tuple(f.name for f in dataclasses.fields(ImageGeometry))
     + ("depth", "lidar_depth", "mask_source")
+    + tuple(f.name for f in dataclasses.fields(LabelGeometry))
     + tuple(f.name for f in dataclasses.fields(Alignment))
     + tuple(f.name for f in dataclasses.fields(Metrics))
     + ("error", "image")

@@ -89,7 +89,14 @@ LABEL_COLUMNS: tuple[Column, ...] = (
     Column("frame_T_world_ego", _POSE, "geometry", "m", "ego -> world at the frame's (LiDAR) timestamp"),
     # labels
     Column("depth", pa.binary(), "label", "m (png16: value/256)", "aligned dense depth, 0 = none"),
-    Column("lidar_depth", pa.binary(), "label", "m (png16: value/256)", "projected sparse LiDAR depth, 0 = none"),
+    Column(
+        "lidar_depth", pa.binary(), "label", "m (sparse-u16: value/256)", "projected LiDAR: its pixels (sparse-u16)"
+    ),
+    # the size and intrinsics of the stored depth / lidar_depth ([output] label_long_side; null: width,
+    # height and K, i.e. full resolution)
+    Column("label_width", pa.int32(), "label", "px", "width of the stored depth and lidar_depth"),
+    Column("label_height", pa.int32(), "label", "px", "height of the stored depth and lidar_depth"),
+    Column("K_label", pa.list_(pa.float64(), 9), "label", "px", "intrinsics of the stored labels: diag(sx, sy, 1) K"),
     Column(
         "mask_source", pa.string(), "label", doc="where the valid mask came from: model, none (no mask output), unknown"
     ),

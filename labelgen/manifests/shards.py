@@ -282,12 +282,16 @@ def write_shard(
     Rows are written one row group at a time, so memory is bounded by ``row_group_rows`` rows.
 
     ``codecs`` (column -> codec of ``labelgen.manifests.codec``) is recorded in the metadata;
-    by default ``depth`` is in the ``output.depth_codec`` of ``meta["config"]`` (the config the
-    pipeline encoded with) and ``lidar_depth`` in PNG-16.
+    by default ``depth`` is in the ``output.depth_codec`` and ``lidar_depth`` in the
+    ``output.lidar_codec`` of ``meta["config"]`` (the config the pipeline encoded with; PNG-16 where
+    it has no such key: a config from before the key existed).
     """
     if codecs is None:
         output = (meta.get("config") or {}).get("output") or {}
-        codecs = {"depth": output.get("depth_codec", DEFAULT_CODEC)}
+        codecs = {
+            "depth": output.get("depth_codec", DEFAULT_CODEC),
+            "lidar_depth": output.get("lidar_codec", DEFAULT_CODEC),
+        }
     codecs = {col: canonical_codec(codecs.get(col, DEFAULT_CODEC)) for col in BLOB_CODEC_COLUMNS}
     full_meta = {
         "schema_version": SCHEMA_VERSION,
