@@ -47,9 +47,11 @@ from pathlib import Path
 import numpy as np
 
 from labelgen import align
-from labelgen.filters.metrics import fit_pixels, split_halves
+from labelgen.filters.metrics import fit_metrics, fit_pixels, split_halves
 
-REAL = Path(os.environ.get("LABELGEN_REAL_SAMPLES", Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"))
+REAL = Path(
+    os.environ.get("LABELGEN_REAL_SAMPLES", Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real")
+)
 COLLAPSE = 0.2  # structure_ratio below this: the fit lost the LiDAR's structure
 
 
@@ -82,7 +84,6 @@ def structure(r: align.AlignResult, d: np.ndarray, l: np.ndarray) -> float:
 def constructed(n: int, share: float, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     l = np.exp(rng.uniform(np.log(3), np.log(60), n))
-    true = l.copy()
     d = (l - 1.0) / 1.3 * (1 + rng.normal(0, 0.02, n))
     out = np.zeros(n, bool)
     out[rng.choice(n, int(round(share * n)), replace=False)] = True
@@ -98,7 +99,7 @@ def table_a(ms: dict, seeds: int) -> None:
     print("-" * (11 + 29 * len(names)))
     for share in (0.0, 0.02, 0.05, 0.10, 0.20, 0.40):
         cells = []
-        for name, fn in ms.items():
+        for fn in ms.values():
             errs, times = [], []
             for seed in range(seeds):
                 d, l, inl = constructed(4760, share, seed)
@@ -160,8 +161,9 @@ def world_images(world: Path, limit: int | None):
 def table_b(ms: dict, world: Path, limit: int | None, far_share: float, thr: dict) -> None:
     acc: dict[tuple[str, str], list] = defaultdict(list)
     counts: dict[str, int] = defaultdict(int)
+    check_ms: dict[str, list[float]] = defaultdict(list)  # the 8-half fit checks, per image
     t0 = time.perf_counter()
-    for k, (path, pat, out, lidar, truth) in enumerate(world_images(world, limit)):
+    for k, (_path, pat, out, lidar, truth) in enumerate(world_images(world, limit)):
         d_full = out.depth.astype(np.float64)
         d, l = fit_pixels(out.depth, out.mask, lidar)
         d = d.astype(np.float64)
@@ -183,6 +185,10 @@ def table_b(ms: dict, world: Path, limit: int | None, far_share: float, thr: dic
             score = valid & ~region
             for name, fn in ms.items():
                 r, dt = timed(fn, dv, l)
+                if vname == "clean" and name in ("roe (plain)", "roe_robust tau=1"):
+                    t1 = time.perf_counter()
+                    fit_metrics(dv, l, r, fn)
+                    check_ms[name].append(1e3 * (time.perf_counter() - t1))
                 if r.degenerate:
                     acc[(vname, name)].append((np.nan, np.nan, False, dt, np.nan))
                     continue
@@ -217,6 +223,10 @@ def table_b(ms: dict, world: Path, limit: int | None, far_share: float, thr: dic
             ms_ = 1e3 * np.median([x[3] for x in v])
             cells.append(f"{ar:7.4f} {col:4d} col {ok:4d}/{len(v):<4d}pass {ms_:6.1f}")
         print(f"{vname:14s} | " + " | ".join(f"{c:>34s}" for c in cells))
+    for name, v in check_ms.items():
+        print(
+            f"fit checks (8 halves: scale_spread, held-out scores) with {name}: median {np.median(v):.1f} ms per image"
+        )
     print()
 
 
@@ -259,7 +269,9 @@ def densified_model(lidar, seed: int) -> tuple[np.ndarray, np.ndarray]:
     grid = np.zeros((hs, ws), np.float32)
     grid[v[src] // small, u[src] // small] = lidar.depth[src]
     have = grid > 0
-    _, labels = cv2.distanceTransformWithLabels((~have).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    _, labels = cv2.distanceTransformWithLabels(
+        (~have).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
     vals = np.zeros(labels.max() + 1, np.float32)
     vals[labels[have]] = grid[have]
     dense = vals[labels]
@@ -272,7 +284,7 @@ def densified_model(lidar, seed: int) -> tuple[np.ndarray, np.ndarray]:
 def table_c(ms: dict) -> None:
     acc: dict[tuple[str, str, str], list] = defaultdict(list)
     n_img: dict[str, int] = defaultdict(int)
-    for k, (ds, path, lidar) in enumerate(real_images()):
+    for k, (ds, _path, lidar) in enumerate(real_images()):
         d_all, fitpx = densified_model(lidar, k)
         l = lidar.depth[fitpx].astype(np.float64)
         d = d_all[fitpx]

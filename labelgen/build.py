@@ -10,6 +10,9 @@ Per scene, from its record (``OUT/records/<scene>.json``) and the two hashes:
   record and its bytes differ too -> **label** it (the model runs);
 * label hash matches, verdict hash differs (thresholds or rules changed) -> **re-judge** it from
   the stored metrics (the model is not loaded when no scene needs labelling);
+* label hash matches but the shard's metrics are older than ``METRICS_VERSION`` -> **upgrade** it:
+  the new metrics are recomputed from the stored labels and it is re-judged
+  (:func:`labelgen.upgrade.upgrade_scene_metrics`; no model);
 * both match -> **keep** it (resumed).
 
 The model is identified from its files (:func:`labelgen.depth.model_fingerprint`), so deciding
@@ -35,6 +38,7 @@ from labelgen.manifests.store import file_matches, iter_records, read_record, wr
 from labelgen.rejudge import rejudge_scene, rules_identity
 from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, verdict_meta
 from labelgen.types import Scene
+from labelgen.upgrade import metrics_outdated, upgrade_scene_metrics
 
 __all__ = ["run_build", "BuildSummary", "BuildPlan", "plan_build", "selection", "BuildRequest", "SceneResult"]
 
@@ -64,11 +68,14 @@ class BuildSummary:
         built = sum(r.status == "built" for r in self.results)
         skipped = sum(r.status == "skipped" for r in self.results)
         rejudged = sum(r.status == "rejudged" for r in self.results)
+        upgraded = sum(r.status == "upgraded" for r in self.results)
         retried = sum(r.attempts > 1 for r in self.results)
         parts = [
             f"{t['scenes']} scenes, {t['images']} images: {t['accepted']} accepted, {t['rejected']} rejected, "
             f"{t['errors']} errors",
-            f"{built} built, {skipped} resumed" + (f", {rejudged} re-judged" if rejudged else ""),
+            f"{built} built, {skipped} resumed"
+            + (f", {rejudged} re-judged" if rejudged else "")
+            + (f", {upgraded} metrics upgraded" if upgraded else ""),
         ]
         if retried:
             parts.append(f"{retried} retried")
@@ -130,6 +137,7 @@ class BuildPlan:
     label_meta: dict[str, Any]
     keep: list[tuple[Scene, dict[str, Any]]] = field(default_factory=list)
     rejudge: list[tuple[Scene, dict[str, Any]]] = field(default_factory=list)
+    upgrade: list[tuple[Scene, dict[str, Any]]] = field(default_factory=list)  # older metrics_version
     label: list[Scene] = field(default_factory=list)
     tampered: list[str] = field(default_factory=list)
     order: list[str] = field(default_factory=list)
@@ -164,6 +172,9 @@ def plan_build(req: BuildRequest, scenes: list[Scene], label_sha: str, label_met
             if tampered:
                 plan.tampered.append(scene.id)
             plan.label.append(scene)
+            continue
+        if metrics_outdated(rec):  # same labels, older metrics: recomputed from the stored labels
+            plan.upgrade.append((scene, rec))
             continue
         thresholds = thresholds_for(req.config.filter, scene.dataset)
         vh = verdict_hash(thresholds, rules_identity())
@@ -293,6 +304,17 @@ def _run_planned(
     if plan.rejudge:
         how = "model not run" if not plan.label else "model run only for the scenes to label"
         notes.append(f"thresholds changed: re-judged {len(plan.rejudge)} scenes from stored metrics, {how}")
+    for scene, rec in plan.upgrade:
+        thresholds = thresholds_for(req.config.filter, scene.dataset)
+        upgrade_scene_metrics(out, rec, thresholds)
+        results.append(
+            SceneResult(scene.id, "upgraded", rows=rec["shard"]["rows"], errors=rec["shard"].get("errors", 0))
+        )
+    if plan.upgrade:
+        notes.append(
+            f"metrics of {len(plan.upgrade)} scenes were older than this labelgen's: recomputed from the stored "
+            "labels and re-judged, model not run"
+        )
 
     if plan.label:
         # The depth codec's optional package, and the model, are checked here once, so either

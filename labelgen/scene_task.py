@@ -88,7 +88,7 @@ class SceneJob:
 @dataclass
 class SceneResult:
     scene: str
-    status: str  # built | skipped | rejudged | failed
+    status: str  # built | skipped | rejudged | upgraded | failed
     rows: int = 0
     errors: int = 0
     message: str | None = None

@@ -394,10 +394,22 @@ def thresholds_markdown() -> str:
     ]
     for t in THRESHOLDS:
         op = "<" if t.bound == "min" else ">"
+        mode = (
+            " (default on with `scale_bounds = \"absolute\"`)"
+            if t.name in ABSOLUTE_KEYS
+            else " (default on with `scale_bounds = \"relative\"`)"
+            if t.name in RELATIVE_KEYS
+            else ""
+        )
         lines.append(
-            f"| `{t.name}` | {t.role} | `{t.metric} {op} {t.name}` | {t.meaning} | {t.unit} | "
+            f"| `{t.name}` | {t.role} | `{t.metric} {op} {t.name}` | {t.meaning}{mode} | {t.unit} | "
             f"{t.range_text()}, or `{_md_number(t.disabled)}` (off) |"
         )
+    modes = " or ".join(f'`"{m}"`' for m in SCALE_BOUNDS_MODES)
+    lines.append(
+        f"| `{SCALE_BOUNDS}` | setting | - | which alignment bounds default to their packaged values (the others "
+        f"default to off) | - | {modes}; default `\"{DEFAULT_SCALE_BOUNDS}\"` |"
+    )
     packaged = _packaged()
     names = [DEFAULT_TABLE] + sorted(n for n in packaged if n != DEFAULT_TABLE)
     lines += ["", "| key | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]

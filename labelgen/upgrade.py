@@ -8,7 +8,10 @@ Public: :func:`upgrade_build`, :func:`transcode_build`, :func:`folder_schema_ver
   record is written for it, and the manifest is rebuilt. A version-1 folder has no label hash, so
   a later ``labelgen build`` into it relabels its scenes; reading, auditing, verifying and
   re-judging (``labelgen build --out OUT --refilter``) work at once.
-* Current schema: nothing to do (said so).
+* Current schema: nothing to do (said so), unless a scene's metrics are older than
+  ``METRICS_VERSION`` (:func:`upgrade_metrics`): the metrics added since are recomputed from the
+  stored labels and the scene is re-judged, no model run (see the section at the end of this module
+  for what is approximate). ``labelgen build`` does the same for such a scene instead of relabelling it.
 * ``--depth-codec X`` (:func:`transcode_build`, after any schema upgrade): every shard whose
   ``depth`` column is in another codec is rewritten with its dense labels re-encoded in ``X``
   (``labelgen.manifests.codec``), every other column copied value for value, and its record and
@@ -22,6 +25,7 @@ Public: :func:`upgrade_build`, :func:`transcode_build`, :func:`folder_schema_ver
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import os
 from collections.abc import Iterator
@@ -30,12 +34,15 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
+from labelgen import align
 from labelgen.config import verdict_hash
 from labelgen.errors import LabelgenError
-from labelgen.filters.rules import thresholds_for
+from labelgen.filters.metrics import stored_fit_metrics
+from labelgen.filters.rules import RULE_INPUTS, thresholds_for
 from labelgen.manifests.codec import CodecError, check_codec, decode_depth, encode_depth
 from labelgen.manifests.manifest import build_manifest, write_manifest
-from labelgen.manifests.schema import KEY, LABEL_FIELDS, SCHEMA_VERSION, VERDICT_FIELDS
+from labelgen.manifests.records import Metrics
+from labelgen.manifests.schema import KEY, LABEL_FIELDS, METRIC_NAMES, METRICS_VERSION, SCHEMA_VERSION, VERDICT_FIELDS
 from labelgen.manifests.shards import (
     META_KEY,
     clean_stale_temporaries,
@@ -47,9 +54,17 @@ from labelgen.manifests.shards import (
 )
 from labelgen.manifests.store import file_matches, iter_records, write_record, write_scene_verdicts
 from labelgen.rejudge import rules_identity
-from labelgen.scene_task import verdict_meta
+from labelgen.scene_task import judge_columns, verdict_meta
 
-__all__ = ["upgrade_build", "transcode_build", "folder_schema_version"]
+__all__ = [
+    "upgrade_build",
+    "transcode_build",
+    "folder_schema_version",
+    "upgrade_metrics",
+    "upgrade_scene_metrics",
+    "metrics_outdated",
+    "record_metrics_version",
+]
 
 
 def _meta(path: Path) -> dict[str, Any]:
@@ -117,6 +132,7 @@ def _upgrade_v1_shard(out: Path, path: Path) -> str:
             "split": meta.get("split"),
             "label_sha256": label_sha,
             "schema_version": SCHEMA_VERSION,
+            "metrics_version": meta.get("metrics_version", 1),
             "upgraded_from_schema": 1,
             "shard": {**written.record(out), "errors": sum(errors)},
             "verdicts": verdicts,
@@ -137,9 +153,14 @@ def upgrade_build(out: Path, depth_codec: str | None = None) -> str:
     if version is None:
         raise LabelgenError(f"{out}/shards: no shards to upgrade")
     if version == SCHEMA_VERSION:
+        summary = f"{out}: already at schema version {SCHEMA_VERSION}"
+        if any(metrics_outdated(r) for r in iter_records(out)):
+            summary += "; " + upgrade_metrics(out)
+        elif depth_codec is None:
+            return summary + "; nothing to do"
         if depth_codec is not None:
-            return transcode_build(out, depth_codec)
-        return f"{out}: already at schema version {SCHEMA_VERSION}; nothing to do"
+            summary += "; " + transcode_build(out, depth_codec)
+        return summary
     summary = _upgrade_schema(out, version)
     if depth_codec is not None:
         summary += "; " + transcode_build(out, depth_codec)
@@ -244,4 +265,122 @@ def transcode_build(out: Path, depth_codec: str) -> str:
     return (
         f"transcoded the depth of {done} scenes from {', '.join(sorted(sources))} to {target} "
         f"({already} already in {target}; no model run, label and verdict hashes unchanged)"
+    )
+
+
+# -- metrics of an older labelgen ---------------------------------------------------------------------
+# A build whose records carry an older metrics_version lacks the metrics added since. They are
+# recomputed from its stored blobs (labelgen.filters.metrics.stored_fit_metrics: the stored depth is
+# scale * model + shift at the mask pixels, so the model depth is known up to that affine map, which
+# is all the fit checks need), the shard is rewritten with every other column copied value for value,
+# and the scene is re-judged. No model runs; label hashes are unchanged.
+_OLD_WRITER_KEYS = ("schema_version", "metrics_version", "labelgen_version", "kind", "codec", "codecs", "units")
+
+
+def record_metrics_version(rec: dict[str, Any]) -> int:
+    """The metrics version a built scene's record was written with (1 before the key existed)."""
+    version = rec.get("metrics_version")
+    return version if isinstance(version, int) else 1
+
+
+def metrics_outdated(rec: dict[str, Any]) -> bool:
+    """Whether a built scene's metrics are older than this labelgen's (``labelgen upgrade`` brings them up)."""
+    return rec.get("status") == "built" and record_metrics_version(rec) < METRICS_VERSION
+
+
+def _fit_of(meta: dict[str, Any]) -> Any:
+    """The build's alignment method as a ``fit(d, l)`` (an old shard without one: plain ROE, the
+    default of the labelgen that wrote it)."""
+    cfg = ((meta.get("config") or {}).get("align")) or {}
+    return functools.partial(
+        align.fit,
+        method=cfg.get("method", "roe"),
+        trunc=cfg.get("trunc") or None,
+        min_points=int(cfg.get("min_points", 2)),
+    )
+
+
+def _upgraded_rows(path: Path, meta: dict[str, Any], batch_rows: int) -> Iterator[dict[str, Any]]:
+    codecs = shard_codecs(meta)
+    fit = _fit_of(meta)
+    pf = pq.ParquetFile(path)
+    names = pf.schema_arrow.names
+    for batch in pf.iter_batches(batch_size=batch_rows):
+        cols = {name: batch.column(name).to_pylist() for name in batch.schema.names}
+        for i in range(batch.num_rows):
+            row = {name: (cols[name][i] if name in names else None) for name in LABEL_FIELDS}
+            row["mask_source"] = row.get("mask_source") or "unknown"
+            if row["error"] is None and row["depth"] is not None and row["lidar_depth"] is not None:
+                where = f"scene {row['scene']} frame {row['frame_index']} {row['camera']}"
+                try:
+                    aligned = decode_depth(row["depth"], codecs["depth"])
+                    lidar = decode_depth(row["lidar_depth"], codecs["lidar_depth"])
+                except CodecError as exc:
+                    raise LabelgenError(
+                        f"{path}: a blob of {where} does not decode ({exc}); rebuild the scene"
+                    ) from None
+                values = stored_fit_metrics(aligned, lidar, row["shift"] or 0.0, fit)
+                row.update(Metrics.from_mapping({**{k: row[k] for k in METRIC_NAMES}, **values}).columns())
+            yield row
+
+
+def upgrade_scene_metrics(out: Path, rec: dict[str, Any], thresholds: dict[str, float] | None = None) -> dict[str, Any]:
+    """Recompute one scene's new metrics from its stored blobs, rewrite its shard (other columns
+    copied), re-judge it under ``thresholds`` (default: those its verdicts were judged with, the keys
+    added since at their packaged defaults) and write its record. Returns the new record."""
+    out = Path(out)
+    path = out / rec["shard"]["path"]
+    meta = read_shard_info(path).meta
+    dataset = rec.get("dataset") or meta.get("dataset")
+    if thresholds is None:
+        recorded = (rec.get("verdicts") or {}).get("thresholds")
+        name = dataset or "default"
+        thresholds = thresholds_for({name: recorded} if isinstance(recorded, dict) else {}, name, datasets=[name])
+    vh = verdict_hash(thresholds, rules_identity())
+    rows_per_group = max(1, ((meta.get("config") or {}).get("output") or {}).get("row_group_rows", 24))
+    new_meta = copy.deepcopy({k: v for k, v in meta.items() if k not in _OLD_WRITER_KEYS})
+    new_meta["upgraded_from_metrics"] = record_metrics_version(rec)
+    columns: dict[str, list[Any]] = {k: [] for k in (*KEY, "error", *RULE_INPUTS)}
+
+    def rows() -> Iterator[dict[str, Any]]:
+        for row in _upgraded_rows(path, meta, rows_per_group):
+            for k in columns:
+                columns[k].append(row.get(k))
+            yield row
+
+    written = write_shard(path, rows(), new_meta, row_group_rows=rows_per_group, codecs=shard_codecs(meta))
+    verdict_rows = judge_columns(columns, thresholds)
+    errors = [e is not None for e in columns["error"]]
+    verdicts = write_scene_verdicts(
+        out, rec["scene"], verdict_rows, errors, verdict_meta(thresholds, vh, rec.get("label_sha256"))
+    )
+    rec = {
+        **rec,
+        "metrics_version": METRICS_VERSION,
+        "upgraded_from_metrics": record_metrics_version(rec),
+        "shard": {**rec["shard"], **written.record(out), "errors": sum(errors)},
+        "verdicts": verdicts,
+    }
+    write_record(out, rec)
+    return rec
+
+
+def upgrade_metrics(out: Path) -> str:
+    """Bring every built scene of ``out`` whose metrics are older to ``METRICS_VERSION`` (no model);
+    returns a one-line summary (see :func:`upgrade_scene_metrics`)."""
+    out = Path(out)
+    for sub in ("shards", "verdicts", "records"):
+        clean_stale_temporaries(out / sub)
+    todo = [r for r in iter_records(out) if metrics_outdated(r)]
+    if not todo:
+        return f"metrics already at version {METRICS_VERSION}"
+    versions = sorted({record_metrics_version(r) for r in todo})
+    for rec in todo:
+        upgrade_scene_metrics(out, rec)
+    write_manifest(out, build_manifest(out))
+    return (
+        f"recomputed the metrics of {len(todo)} scenes from their stored labels (metrics version "
+        f"{', '.join(map(str, versions))} -> {METRICS_VERSION}; no model run, labels unchanged, mask_source "
+        "'unknown') and re-judged them with their thresholds plus the new rules' defaults; "
+        "`labelgen build --out OUT --refilter` applies the current default thresholds"
     )

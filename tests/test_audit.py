@@ -221,3 +221,30 @@ def test_errors_section_lists_every_failed_sample_and_scene(build, tmp_path):
     assert "scene-9999: sample table broken" in text
     assert "1 failed scenes" in result.summary
     assert json.loads((out / "audit" / "errors.json").read_text())["rows"][0]["error"] == errors[1]
+
+
+def test_audit_says_why_a_rule_is_not_applicable_and_shows_held_out_accuracy(build, tmp_path):
+    """A model without a mask output: overlap is null, the report says why low_overlap cannot judge."""
+    out = tmp_path / "labels"
+    shutil.copytree(build, out)
+    for path in (out / "shards").glob("*.parquet"):
+        pf = pq.ParquetFile(path)
+        table = pf.read()
+        n = table.num_rows
+        table = table.set_column(table.schema.get_field_index("overlap"), "overlap", pa.nulls(n, pa.float64()))
+        table = table.set_column(
+            table.schema.get_field_index("mask_source"), "mask_source", pa.array(["none"] * n, pa.string())
+        )
+        pq.write_table(table.replace_schema_metadata(pf.schema_arrow.metadata), path)
+    from labelgen.manifests.manifest import build_manifest, write_manifest
+
+    write_manifest(out, build_manifest(out))
+    result = run_audit(out, examples=1, progress=False)
+    text = result.index.read_text()
+    assert "overlap not applicable: the model outputs no mask" in text
+    assert "low_overlap: overlap not applicable: the model outputs no mask" in result.summary
+    na = {r["data-rule"]: r["data-not-applicable"] for r in _parse(result.index).rows if "data-rule" in r}
+    assert int(na["low_overlap"]) == result.counts["images"] - result.counts["errors"]
+    assert "held out abs_rel=" in text and "in-sample abs_rel=" in text
+    summary = json.loads((out / "audit" / "summary.json").read_text())
+    assert any(x["rule"] == "low_overlap" and x["count"] for x in summary["not_applicable"])

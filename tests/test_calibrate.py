@@ -26,6 +26,7 @@ from labelgen.filters.calibrate import (
 )
 from labelgen.filters.rules import RULE_INPUTS, RULES_TABLE, evaluate, verdict_row
 from labelgen.manifests.manifest import build_manifest, write_manifest
+from labelgen.manifests.schema import LABEL_FIELDS
 from labelgen.manifests.store import write_scene
 from labelgen.thresholds import packaged_defaults, thresholds_for
 
@@ -72,8 +73,10 @@ def _row(scene: str, k: int, m: dict, thresholds: dict, error: str | None = None
         "residual": 0.01,
         "image": None,
         "error": error,
+        "mask_source": "model",
         **m,
     }
+    row.update({k: None for k in LABEL_FIELDS if k not in row})  # metrics the grid leaves out
     return {**row, **({"accepted": False, "reasons": [], "patterns": []} if error else verdict_row(m, thresholds))}
 
 

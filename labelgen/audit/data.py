@@ -2,8 +2,8 @@
 
 Public: :func:`load_rows`, :func:`read_full_rows`, :func:`load_manifest`, :func:`find_thresholds`,
 :func:`sensitivity`, :func:`build_context`, :class:`AuditContext`, :class:`Histogram`,
-:class:`SensitivityPanel`, :class:`SensitivityPlot`, :class:`Example`, ``SCALAR_COLUMNS``,
-``PATTERN_NAMES``.
+:class:`SensitivityPanel`, :class:`SensitivityPlot`, :class:`Example`, :func:`not_applicable_rows`,
+``SCALAR_COLUMNS``, ``PATTERN_NAMES``.
 
 Everything except the examples comes from small scalar columns, read through :func:`load_rows`
 (the one function that reads rows); depth maps and images are decoded only for the N worst
@@ -30,7 +30,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from labelgen.filters.rules import PATTERN_NAMES, RULES, RULES_TABLE, SIGNALS_TABLE, Rule
+from labelgen.filters.rules import PATTERN_NAMES, RULES, RULES_TABLE, SIGNALS_TABLE, Rule, not_applicable_reason
 from labelgen.manifests.schema import METRIC_NAMES
 
 __all__ = [
@@ -47,12 +47,13 @@ __all__ = [
     "Example",
     "SCALAR_COLUMNS",
     "PATTERN_NAMES",
+    "not_applicable_rows",
 ]
 
 METRICS = list(METRIC_NAMES)
 SCALAR_COLUMNS = [
     "dataset", "split", "scene", "frame_index", "camera", "image_path",
-    "scale", "shift", "points", "residual", "degenerate", *METRICS,
+    "scale", "shift", "points", "residual", "degenerate", "mask_source", *METRICS,
     "accepted", "reasons", "patterns", "error",
 ]  # fmt: skip
 # Metrics drawn on a log axis when they span a wide range.
@@ -390,6 +391,8 @@ class AuditContext:
     examples: dict[str, list[Example]]
     n_examples: int
     error_rows: list[dict[str, Any]]
+    # per rule: {"rule", "count", "reasons": [(why, images)]}: images the rule could not judge and why
+    not_applicable: list[dict[str, Any]] = field(default_factory=list)
     error_cap: float = ERROR_CAP
     t0: float = field(default_factory=time.perf_counter)
 
@@ -507,6 +510,47 @@ def _sensitivities(
             subplots.append((key, panels))
         plots.append(SensitivityPlot(r.id, r.metric, subplots, r.kind == "bounds", len(thr_by_ds) > 1))
     return plots, rows
+
+
+def not_applicable_rows(row: dict[str, Any]) -> list[str]:
+    """One line per rule that could not judge ``row`` (its stored columns), e.g.
+    ``overlap not applicable: the model outputs no mask`` (error rows: none)."""
+    if row.get("error") is not None:
+        return []
+    lines = []
+    for r in RULES_TABLE:
+        why = not_applicable_reason(r.id, row)
+        if why is not None and why not in lines:
+            lines.append(why)
+    return lines
+
+
+def _not_applicable(table: pa.Table) -> list[dict[str, Any]]:
+    """Per rule: how many error-free images it could not judge and why (grouped by the few columns
+    the reason depends on, so the cost does not grow with the rows)."""
+    err = table.column("error").is_valid().to_numpy(zero_copy_only=False)
+    deg = table.column("degenerate").fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
+    ms = np.array([str(v) if v is not None else "" for v in table.column("mask_source").to_pylist()], dtype=object)
+    lp0 = _num(table, "lidar_points") == 0
+    out = []
+    for r in RULES_TABLE:
+        if r.kind == "flag":
+            continue
+        missing = ~np.isfinite(_num(table, r.metric))
+        na = (missing | (deg & (not r.judged_when_degenerate))) & ~err
+        reasons: Counter[str] = Counter()
+        if na.any():
+            keys = Counter(zip(deg[na], ms[na], lp0[na], missing[na]))
+            for (d, m, z, miss), n in keys.items():
+                row = {
+                    r.metric: None if miss else 1.0,
+                    "degenerate": bool(d),
+                    "mask_source": m or None,
+                    "lidar_points": 0 if z else 1,
+                }
+                reasons[not_applicable_reason(r.id, row) or f"{r.metric} not applicable"] += n
+        out.append({"rule": r.id, "count": int(na.sum()), "reasons": reasons.most_common()})
+    return out
 
 
 def _alignment(table: pa.Table, thr_by_ds: dict[str, dict[str, float]]) -> dict[str, Any]:
@@ -672,5 +716,6 @@ def build_context(out: Path | str, examples: int = 3, by: str = "camera", progre
         examples=ex,
         n_examples=int(examples),
         error_rows=error_rows,
+        not_applicable=_not_applicable(table),
         t0=t0,
     )

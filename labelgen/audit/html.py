@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from labelgen.audit.data import METRICS, PATTERN_NAMES, AuditContext
+from labelgen.audit.data import METRICS, PATTERN_NAMES, AuditContext, not_applicable_rows
 from labelgen.filters.rules import RULE_PATTERNS
 
 __all__ = ["Figures", "ExampleFigures", "render_html"]
@@ -111,16 +111,23 @@ def _totals(ctx: AuditContext) -> list[str]:
         )
     parts.append(
         "</table><h3>Rules</h3><table id=rules-table><tr><th class=l>rule</th><th>rejected images</th>"
-        "<th>% of images</th><th>patterns</th></tr>"
+        "<th>% of images</th><th>patterns</th><th>not applicable</th><th class=l>why not applicable</th></tr>"
     )
+    na = {x["rule"]: x for x in ctx.not_applicable}
     for rule in ctx.rules:
         n = c["rules"].get(rule, 0)
         pats = RULE_PATTERNS.get(rule, "")
+        x = na.get(rule, {"count": 0, "reasons": []})
+        why = "; ".join(f"{text} ({k})" for text, k in x["reasons"])
         parts.append(
-            f"<tr data-rule='{_e(rule)}' data-count='{n}'><td class=l>{_e(rule)}</td><td>{n}</td>"
-            f"<td>{_pct(n, c['images'])}</td><td>{_e(', '.join(pats))}</td></tr>"
+            f"<tr data-rule='{_e(rule)}' data-count='{n}' data-not-applicable='{x['count']}'><td class=l>{_e(rule)}"
+            f"</td><td>{n}</td><td>{_pct(n, c['images'])}</td><td>{_e(', '.join(pats))}</td><td>{x['count']}</td>"
+            f"<td class=l>{_e(why)}</td></tr>"
         )
-    parts.append("</table>")
+    parts.append(
+        "</table><p>Not applicable: the rule could not judge the image (its metric is missing, or the "
+        "alignment is degenerate); it never fires there.</p>"
+    )
     for title, rows in ctx.groups:
         parts.append(_group_table(title, rows, ctx.rules))
     return parts
@@ -171,12 +178,16 @@ def _examples(ctx: AuditContext, fig: Figures) -> list[str]:
             lg = ef.legend
             fired = ", ".join(row.get("reasons") or []) or "-"
             metrics = " ".join(f"{m}={_fmt(row.get(m))}" for m in METRICS)
-            align = " ".join(f"{m}={_fmt(row.get(m))}" for m in ("scale", "shift", "points", "residual"))
+            align = " ".join(f"{m}={_fmt(row.get(m))}" for m in ("scale", "shift", "points", "residual", "mask_source"))
+            na_lines = not_applicable_rows(row)
             parts.append(
                 f"<div class=card><div><b>{_e(row['scene'])}</b> frame {_e(row['frame_index'])} "
                 f"<b>{_e(row['camera'])}</b> &middot; <code>{_e(row['image_path'])}</code></div>"
                 f"<div>rules fired: <b>{_e(fired)}</b> &middot; patterns: {_e(', '.join(row.get('patterns') or []))}</div>"
                 f"<div>metrics: {_e(metrics)}</div><div>alignment: {_e(align)}</div>"
+                f"<div>accuracy: in-sample abs_rel={_fmt(row.get('abs_rel'))} delta1={_fmt(row.get('delta1'))}; "
+                f"held out abs_rel={_fmt(row.get('abs_rel_holdout'))} delta1={_fmt(row.get('delta1_holdout'))}</div>"
+                + "".join(f"<div class=na>{_e(t)}</div>" for t in na_lines)
             )
             note = ef.note or ex.image_note
             if note:

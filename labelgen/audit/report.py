@@ -95,6 +95,7 @@ def run_audit(out: Path | str, examples: int = 3, by: str = "camera", progress: 
                 "thresholds": ctx.thresholds,
                 f"by_{by}": ctx.by_rows,
                 "warnings": ctx.warnings,
+                "not_applicable": ctx.not_applicable,
                 # what `stale_audit_note` compares: the verdict tables this report was made from
                 "verdicts_fingerprint": _fingerprint(out),
             },
@@ -132,6 +133,9 @@ def _summary_text(ctx: AuditContext, index: Path) -> str:
     if counts["rules"]:
         top = sorted(counts["rules"].items(), key=lambda kv: -kv[1])
         lines.append("rules: " + ", ".join(f"{r} {k}" for r, k in top))
+    for x in ctx.not_applicable:
+        for text, k in x["reasons"]:
+            lines.append(f"{x['rule']}: {text} ({k} images)")
     worst = [g for g in ctx.by_rows if g["rejected"]][:5]
     if worst:
         lines.append(

@@ -3,7 +3,8 @@
 Public: :data:`REFERENCE_WIDTH`, :data:`EXPOSURE_LOW`, :data:`EXPOSURE_HIGH`, :data:`METRIC_NAMES`,
 :data:`SPLITS`, :data:`SPLIT_SEED`, :data:`SPREAD_DEGENERATE`, :data:`FIT_METRICS`, :func:`overlap`,
 :func:`depth_errors`, :func:`uv_spread`, :func:`exposure`, :func:`sharpness`, :func:`grey`,
-:func:`split_halves`, :func:`fit_metrics`, :func:`fit_pixels`, :func:`compute_metrics`.
+:func:`split_halves`, :func:`fit_metrics`, :func:`stored_fit_metrics`, :func:`fit_pixels`,
+:func:`compute_metrics`.
 
 Definitions (the "LiDAR pixels" are the pixels with ``lidar_depth > 0``; one per pixel after the
 z-buffer, so counts are pixels, not raw returns):
@@ -58,6 +59,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from labelgen.align import AlignResult
 from labelgen.geometry import SparseDepth
 from labelgen.manifests.schema import METRIC_NAMES  # the metric columns, in schema order (one list)
 
@@ -78,6 +80,7 @@ __all__ = [
     "FIT_METRICS",
     "split_halves",
     "fit_metrics",
+    "stored_fit_metrics",
     "fit_pixels",
     "compute_metrics",
 ]
@@ -247,6 +250,30 @@ def fit_metrics(
     return out
 
 
+def stored_fit_metrics(
+    aligned: np.ndarray, lidar_depth: np.ndarray, shift: float, fit: FitFn
+) -> dict[str, float | None]:
+    """:data:`FIT_METRICS` recomputed from a stored label, without the model (``labelgen upgrade``).
+
+    ``aligned``: the decoded dense label (``scale * model + shift`` at the mask pixels, 0 elsewhere);
+    ``lidar_depth``: the decoded LiDAR image; ``shift``: the stored alignment shift; ``fit``: the build's
+    alignment method. The label is an affine map of the model depth, and every method fits lines, so
+    fitting the label instead of the model depth gives the same lines (the halves' scales all divided
+    by the build's scale: ``scale_spread`` is unchanged; the held-out scores, ``structure_ratio`` the
+    same). Approximate: both images are quantised (PNG-16: 1/256 m), and the fit pixels are taken as
+    the LiDAR pixels with a label > 0 (a mask pixel whose aligned depth was <= 0 is not stored).
+    """
+    a = np.asarray(aligned, dtype=np.float64)
+    lid = np.asarray(lidar_depth, dtype=np.float64)
+    sel = (lid > 0) & (a > 0)
+    a, lid = a[sel], lid[sel]
+    identity = AlignResult(scale=1.0, shift=0.0, points=int(a.size), residual=0.0)
+    out = fit_metrics(a, lid, identity, fit)
+    if out["shift_rel"] is not None:
+        out["shift_rel"] = float(shift) / float(np.median(lid))
+    return out
+
+
 def fit_pixels(
     model_depth: np.ndarray, mask: np.ndarray, lidar: SparseDepth | np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -276,25 +303,20 @@ def compute_metrics(
     the four LiDAR metrics then read only those pixels) or the dense (H, W) depth image (scanned;
     the same values). The fit checks (:data:`FIT_METRICS`) need ``model_depth`` (the model's (H, W)
     depth), ``alignment`` (its result) and ``fit`` (the method, for the halves); without them they are
-    ``None``. ``mask_source = "none"`` (the model has no mask output) makes ``overlap`` ``None``."""
+    left out of the result (``None`` in a record). ``mask_source = "none"`` (the model has no mask output) makes ``overlap`` ``None``."""
     if not isinstance(lidar, SparseDepth):
         lidar = np.asarray(lidar)
     abs_rel, delta1 = depth_errors(aligned, lidar)
-    fitted: dict[str, Any] = dict.fromkeys(FIT_METRICS)
-    if model_depth is not None and alignment is not None and fit is not None:
-        d, lid = fit_pixels(model_depth, mask, lidar)
-        fitted = fit_metrics(d, lid, alignment, fit)
-    return {
+    out = {
         "overlap": None if mask_source == "none" else overlap(mask, lidar),
         "abs_rel": abs_rel,
-        "abs_rel_holdout": fitted["abs_rel_holdout"],
         "delta1": delta1,
-        "delta1_holdout": fitted["delta1_holdout"],
         "lidar_points": len(lidar) if isinstance(lidar, SparseDepth) else int(np.count_nonzero(lidar > 0)),
         "uv_spread": uv_spread(lidar),
-        "scale_spread": fitted["scale_spread"],
-        "shift_rel": fitted["shift_rel"],
-        "structure_ratio": fitted["structure_ratio"],
         "exposure": exposure(image),
         "sharpness": sharpness(image),
     }
+    if model_depth is not None and alignment is not None and fit is not None:
+        d, lid = fit_pixels(model_depth, mask, lidar)
+        out.update(fit_metrics(d, lid, alignment, fit))
+    return out

@@ -315,13 +315,25 @@ def not_applicable_reason(rule_id: str, row: Mapping[str, Any]) -> str | None:
         return "overlap not applicable: the model outputs no mask"
     if row.get("lidar_points") == 0:
         return f"{r.metric} not applicable: the image has no LiDAR pixel"
+    if row.get("degenerate") and r.metric in _FIT_DERIVED:
+        return f"{r.metric} not applicable: the alignment is degenerate"
     if row.get("mask_source") is None and r.metric in _NEW_METRICS:
         return f"{r.metric} not applicable: the build is older than this metric (run `labelgen upgrade OUT`)"
-    if r.metric in ("abs_rel", "delta1", "structure_ratio", "scale_spread", "shift_rel"):
-        return f"{r.metric} not applicable: no LiDAR pixel with a label to fit or score"
+    if r.metric in _FIT_DERIVED:
+        return f"{r.metric} not applicable: too few LiDAR pixels with a label to fit or score"
     return f"{r.metric} not applicable: the metric is missing"
 
 
+# Metrics that need a (non-degenerate) fit.
+_FIT_DERIVED = (
+    "abs_rel",
+    "delta1",
+    "abs_rel_holdout",
+    "delta1_holdout",
+    "scale_spread",
+    "shift_rel",
+    "structure_ratio",
+)
 # Metrics added with METRICS_VERSION 2 (null in builds from before it until `labelgen upgrade`).
 _NEW_METRICS = ("scale_spread", "shift_rel", "structure_ratio", "abs_rel_holdout", "delta1_holdout")
 
