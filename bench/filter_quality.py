@@ -18,6 +18,24 @@ Plus the false rejection rate on clean images (with the rules that rejected them
 of the accepted labels against the synthetic truth (per image over the pixels where both the label
 and the truth have depth, then the mean over images; pooled over pixels in brackets).
 
+The two failure classes beyond (a)-(e) (``labelgen.synthetic``):
+
+* ``collapse`` (far-depth model outliers that collapse plain ROE) is scored like (a)-(e) in the same
+  table, attributed to the pattern of the rule ``alignment_collapse`` when the filter has that rule
+  (picked up automatically); without it the row lists the rules that fire on those images and
+  recall is ``n/a``.
+* ``ego body`` (the vehicle's body in ``CAM_BACK``): the share of the stored LiDAR pixels of those
+  images that lie inside the true body region, and the share of the true body region that their
+  dense labels cover, as stored and after applying the self masks of :mod:`labelgen.selfmask` to
+  the stored sparse LiDAR and dense labels (``data``: derived from the scene's images;
+  ``geometry``: the known body model); both must drop to 0. Then the build is re-run in-process
+  with the data masks applied where the pipeline will apply them (the LiDAR pixels after
+  projection, the dense label before encoding), by wrapping ``pipeline.project_lidar`` and
+  ``pipeline.label_image``, and the table is printed again ("with self-masking"): there the ego-body
+  images count as clean. This emulation stands in until the pipeline applies the masks itself
+  (``--selfmask-rerun geometry,data`` picks the masks, ``''`` skips it; default ``geometry``, what
+  ``[selfmask] mode = "auto"`` gives the synthetic world).
+
 Then the calibrate recipe (``--recipe``, default the README's ``--drop abs_rel=5%``): it runs
 ``labelgen calibrate OUT <recipe> --out OUT/../calibrated.toml``, re-judges every image with
 :func:`labelgen.filters.rules.evaluate` on the build's stored metrics and the calibrated thresholds,
@@ -27,7 +45,8 @@ A sweep (``--sweep``) measures single drops the same way (through
 where a drop starts to lose recall and whether calibrate warned.
 
 Targets: recall >= 0.95 every pattern, attribution >= 0.9, false rejection <= 5 %, accepted-label
-AbsRel <= 0.03; recipe: recall after >= recall before for every pattern.
+AbsRel <= 0.03; recipe: recall after >= recall before for every pattern; ego body: no stored LiDAR
+pixel and no label inside the true body region once masked.
 
 Usage::
 
@@ -51,6 +70,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from click.testing import CliRunner
 
@@ -58,16 +78,45 @@ from labelgen.build import BuildRequest, run_build
 from labelgen.cli import cli
 from labelgen.config import load_config
 from labelgen.filters.calibrate import current_thresholds, load_build_metrics, parse_drop, propose_thresholds
-from labelgen.filters.rules import PATTERNS, RULE_INPUTS, evaluate
-from labelgen.manifests.codec import decode_depth_png16
+from labelgen.filters.rules import PATTERNS, RULE_INPUTS, RULE_PATTERNS, RULES, evaluate
 from labelgen.manifests.store import read_build
 from labelgen.synthetic import generate_world
 from labelgen.thresholds import thresholds_for
+
+try:  # every codec, by its magic bytes
+    from labelgen.manifests.codec import decode_depth as decode_depth_blob
+except ImportError:  # older labelgen: PNG-16 only
+    from labelgen.manifests.codec import decode_depth_png16 as decode_depth_blob
 
 TARGETS = {"recall": 0.95, "attribution": 0.9, "false_rejection": 0.05, "abs_rel": 0.03}
 # What the README's calibrate section tells users to run.
 README_RECIPE = "--drop abs_rel=5%"
 DEFAULT_SWEEP = "abs_rel=1%,abs_rel=5%,abs_rel=10%,abs_rel=20%,delta1=5%,delta1=20%,all=5%"
+# The failure classes beyond (a)-(e), as truth/injections.json names them.
+COLLAPSE = "collapse"
+EGO_BODY = "ego_body"
+COLLAPSE_RULE = "alignment_collapse"
+
+
+def collapse_key() -> str | None:
+    """The pattern the filter blames a collapse on: that of its rule ``alignment_collapse``, or None
+    while the filter has no such rule."""
+    if COLLAPSE_RULE not in RULES:
+        return None
+    pats = RULE_PATTERNS[COLLAPSE_RULE]
+    if isinstance(pats, str):  # a pattern name, or a string of one-letter patterns
+        pats = [pats] if pats in PATTERNS else list(pats)
+    new = [p for p in pats if p not in ("a", "b", "c", "d", "e")]
+    return (new or list(pats) or [None])[0]
+
+
+def failure_classes() -> list[tuple[str, str, str | None]]:
+    """``(row label, injected pattern, attribution key)`` of every scored class: (a)-(e), then collapse."""
+    return [(p, p, p) for p in ("a", "b", "c", "d", "e")] + [(COLLAPSE, COLLAPSE, collapse_key())]
+
+
+def decode(blob: bytes) -> np.ndarray:
+    return np.asarray(decode_depth_blob(blob), dtype=np.float64)
 
 
 def truth_depth(world: Path, image_path: str) -> np.ndarray:
@@ -77,38 +126,254 @@ def truth_depth(world: Path, image_path: str) -> np.ndarray:
 
 def label_abs_rel(world: Path, row: dict) -> tuple[float, float, int]:
     """(per-image AbsRel, sum of |a - D| / D, pixel count) of one accepted label against the truth."""
-    a = decode_depth_png16(row["depth"]).astype(np.float64)
+    a = decode(row["depth"])
     D = truth_depth(world, row["image_path"])
     sel = (a > 0) & (D > 0)
     err = np.abs(a[sel] - D[sel]) / D[sel]
     return float(err.mean()) if err.size else float("nan"), float(err.sum()), int(err.size)
 
 
-def score(by_path: dict[str, dict[str, Any]], injected: dict[str, str]) -> dict[str, Any]:
-    """Per pattern (recall, attribution, sole attribution, rules) and on clean images (false
-    rejection) of verdicts ``{image_path: {accepted, reasons, patterns, error}}``."""
+def score(
+    by_path: dict[str, dict[str, Any]], injected: dict[str, str], clean_patterns: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """Per failure class (recall, attribution, sole attribution, rules; :func:`failure_classes`) and on
+    clean images (false rejection) of verdicts ``{image_path: {accepted, reasons, patterns, error}}``.
+    Images injected with a pattern in ``clean_patterns`` count as clean (the ego body once masked).
+    A class without an attribution key (collapse before the filter has its rule) has recall,
+    attribution and sole ``nan``."""
     out: dict[str, Any] = {"patterns": {}}
-    for pat in PATTERNS:
+    for label, pat, key in failure_classes():
         rs = [by_path[p] for p, q in injected.items() if q == pat and by_path[p]["error"] is None]
         rej = [r for r in rs if not r["accepted"]]
-        hit = [r for r in rej if pat in r["patterns"]]
-        exact = [r for r in rej if list(r["patterns"]) == [pat]]
-        out["patterns"][pat] = {
+        nan = float("nan")
+        hit = [r for r in rej if key in r["patterns"]] if key else []
+        exact = [r for r in rej if list(r["patterns"]) == [key]] if key else []
+        out["patterns"][label] = {
             "n": len(rs),
             "rejected": len(rej),
-            "recall": len(hit) / len(rs) if rs else float("nan"),
-            "attrib": len(hit) / len(rej) if rej else float("nan"),
-            "sole": len(exact) / len(rej) if rej else float("nan"),
+            "recall": len(hit) / len(rs) if rs and key else nan,
+            "attrib": len(hit) / len(rej) if rej and key else nan,
+            "sole": len(exact) / len(rej) if rej and key else nan,
             "rules": Counter(x for r in rs for x in r["reasons"]).most_common(3),
-            "blamed": Counter("".join(r["patterns"]) or "-" for r in rs).most_common(3),
+            "blamed": Counter("+".join(r["patterns"]) or "-" for r in rs).most_common(3),
+            "scored": key is not None,
         }
-    clean = [r for p, r in by_path.items() if p not in injected and r["error"] is None]
+    clean = [
+        r for p, r in by_path.items() if (injected.get(p) in clean_patterns or p not in injected) and r["error"] is None
+    ]
     clean_rej = [r for r in clean if not r["accepted"]]
     out["clean"] = len(clean)
     out["false_rejected"] = len(clean_rej)
     out["false_rejection"] = len(clean_rej) / len(clean) if clean else float("nan")
     out["false_rules"] = Counter(x for r in clean_rej for x in r["reasons"]).most_common(4)
     return out
+
+
+def label_of(pat: str) -> str:
+    return f"({pat})" if len(pat) == 1 else pat
+
+
+def print_table(s: dict[str, Any], head: str) -> bool:
+    """The per-class table and the clean line of a :func:`score`; returns whether the targets hold."""
+    print(head)
+    print("-" * 100)
+    ok = True
+    for pat, p in s["patterns"].items():
+        if len(pat) == 1 or (p["scored"] and p["n"]):
+            ok &= bool(p["n"]) and p["recall"] >= TARGETS["recall"] and p["sole"] >= TARGETS["attribution"]
+
+        def num(v: float, p: dict = p) -> str:
+            return f"{v:7.3f}" if p["scored"] else f"{'n/a':>7s}"
+
+        print(
+            f"{label_of(pat):8s} {p['n']:8d} {num(p['recall'])} {num(p['attrib'])} {num(p['sole'])} {p['rejected']:8d}  "
+            f"{', '.join(f'{k} {v}' for k, v in p['rules'])} ({', '.join(f'{k}:{v}' for k, v in p['blamed'])})"
+        )
+    ok &= s["false_rejection"] <= TARGETS["false_rejection"]
+    print("-" * 100)
+    print(
+        f"clean    {s['clean']:8d}  false rejection {s['false_rejection']:.3f} ({s['false_rejected']} images"
+        + (f": {', '.join(f'{k} {v}' for k, v in s['false_rules'])}" if s["false_rules"] else "")
+        + ")"
+    )
+    return ok
+
+
+def _body_truth(world: Path, inj_records: list[dict]) -> dict[str, np.ndarray]:
+    """The true ego-body mask of every image that shows the body, by image path."""
+    masks: dict[str, np.ndarray] = {}
+    by_file: dict[str, np.ndarray] = {}
+    for r in inj_records:
+        eb = r.get("ego_body")
+        if eb:
+            if eb["mask_path"] not in by_file:
+                by_file[eb["mask_path"]] = cv2.imread(str(world / eb["mask_path"]), cv2.IMREAD_GRAYSCALE) > 0
+            masks[r["image_path"]] = by_file[eb["mask_path"]]
+    return masks
+
+
+def _inside(rows: list[dict], truth: dict[str, np.ndarray], masks: dict[str, Any] | None) -> tuple[float, int, float]:
+    """(share of the rows' LiDAR pixels inside the true body, that pixel count, share of the true body
+    covered by their dense labels), pooled over the rows, after applying ``masks`` (by image path)."""
+    from labelgen.geometry import SparseDepth
+    from labelgen.selfmask import apply_to_dense, apply_to_sparse
+
+    lid_in = lid_all = cover = body_px = 0
+    for r in rows:
+        body = truth[r["image_path"]]
+        m = masks.get(r["image_path"]) if masks else None
+        if r.get("lidar_depth"):
+            sp = apply_to_sparse(SparseDepth.from_dense(decode(r["lidar_depth"])), m)
+            lid_in += int(body.reshape(-1)[sp.lin].sum())
+            lid_all += len(sp)
+        if r.get("depth"):
+            label = apply_to_dense(decode(r["depth"]), m)
+            cover += int(((label > 0) & body).sum())
+            body_px += int(body.sum())
+    return lid_in / max(1, lid_all), lid_in, cover / max(1, body_px)
+
+
+def scene_self_masks(world: Path) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """Self masks of every image of the world by image path: (data, geometry, stats). ``stats`` has the
+    data masks' IoU with the truth on the body cameras, their share on the other cameras and their cost."""
+    from labelgen.adapters import open_adapter
+    from labelgen.selfmask import compute_scene_masks, geometry_masks, synthetic_ego_body
+
+    adapter = open_adapter("nuscenes", world, version="v1.0-mini")
+    data: dict[str, Any] = {}
+    geometry: dict[str, Any] = {}
+    ious: list[float] = []
+    others: list[float] = []
+    refused: list[str] = []
+    t_data = 0.0
+    n_img = 0
+    for scene in adapter.scenes():
+        frames = list(adapter.frames(scene.id))
+        t0 = time.perf_counter()
+        dm = compute_scene_masks(frames)
+        t_data += time.perf_counter() - t0
+        n_img += sum(len(f.cameras) for f in frames)
+        body = synthetic_ego_body(world, scene.id)
+        gm = geometry_masks(body, frames[0].cameras) if body is not None else {}
+        for name, sm in dm.items():
+            g = gm.get(name)
+            if g is not None and not g.empty:
+                ious.append(float((sm.mask & g.mask).sum() / max(1, (sm.mask | g.mask).sum())))
+                if sm.empty:
+                    refused.append(f"{scene.id}/{name} ({sm.stats.get('frames', 0)} frames): {sm.reason}")
+            else:
+                others.append(sm.share)
+        for fr in frames:
+            for cam in fr.cameras:
+                data[cam.image_path] = dm.get(cam.name)
+                geometry[cam.image_path] = gm.get(cam.name)
+    n_scenes = len(adapter.scenes())
+    stats = {
+        "iou": ious,
+        "other_share": float(np.mean(others)) if others else 0.0,
+        "refused": refused,
+        "ms_per_scene": 1000.0 * t_data / max(1, n_scenes),
+        "ms_per_image": 1000.0 * t_data / max(1, n_img),
+    }
+    return data, geometry, stats
+
+
+def selfmasked_build(req: BuildRequest, masks: dict[str, Any]) -> list[dict[str, Any]]:
+    """The build re-run in-process with ``masks`` (by image path) applied where the pipeline will apply
+    them: LiDAR pixels dropped after projection, the model's depth and mask cleared inside before
+    alignment (so the dense label is 0 there). Returns the label rows with their verdicts."""
+    import dataclasses
+
+    import labelgen.pipeline as pl
+    from labelgen.depth.base import DepthOutput
+    from labelgen.scene_task import judge_columns, open_adapter, open_model
+    from labelgen.selfmask import apply_to_dense, apply_to_sparse
+
+    if not (hasattr(pl, "project_lidar") and hasattr(pl, "label_image")):
+        raise SystemExit("labelgen.pipeline has no project_lidar / label_image to wrap; update the emulation")
+    project, label = pl.project_lidar, pl.label_image
+
+    def masked_project(points, camera, params):
+        return apply_to_sparse(project(points, camera, params), masks.get(camera.image_path))
+
+    def masked_label(pending, output, cfg):
+        m = masks.get(pending.camera.image_path)
+        if m is not None and not m.empty and isinstance(output, DepthOutput):
+            output = dataclasses.replace(output, depth=apply_to_dense(output.depth, m), mask=output.mask & ~m.mask)
+        return label(pending, output, cfg)
+
+    adapter, model = open_adapter(req), open_model(req)
+    thresholds = thresholds_for(req.config.filter, "nuscenes")
+    pl.project_lidar, pl.label_image = masked_project, masked_label
+    try:
+        rows = [
+            rec.label_row() for sc in adapter.scenes() for rec in pl.iter_scene_rows(adapter, sc, model, req.config)
+        ]
+    finally:
+        pl.project_lidar, pl.label_image = project, label
+    cols = {k: [r[k] for r in rows] for k in rows[0]}
+    for r, v in zip(rows, judge_columns(cols, thresholds), strict=True):
+        r.update(accepted=v["accepted"], reasons=v["reasons"], patterns=v["patterns"])
+    return rows
+
+
+def report_ego_body(
+    world: Path,
+    out: Path,
+    inj_records: list[dict],
+    rerun: list[str],
+    head: str,
+    injected: dict[str, str],
+    req: BuildRequest,
+) -> bool:
+    """The ego-body section: LiDAR pixels and labels inside the true body, stored and masked, the masks'
+    quality and cost, and for each source in ``rerun`` the table with self-masking emulated. Returns
+    whether the masked shares are 0 (and whether those tables meet the targets)."""
+    truth = _body_truth(world, inj_records)
+    cols = ["image_path", "depth", "lidar_depth", "accepted", "reasons", "patterns", "error"]
+    rows = [r for r in read_build(out, columns=cols).to_pylist() if r["image_path"] in truth]
+    rej = [r for r in rows if not r["accepted"] and r["error"] is None]
+    clean = [r for r in rows if injected.get(r["image_path"]) == EGO_BODY and r["error"] is None]
+    clean_rej = [r for r in clean if not r["accepted"]]
+    print()
+    print(
+        f"ego body: {len(rows)} images show it (CAM_BACK), {len(clean)} with no other failure; rejected {len(rej)} "
+        f"of all, {len(clean_rej)} of those ({', '.join(f'{k} {v}' for k, v in Counter(x for r in clean_rej for x in r['reasons']).most_common(3)) or '-'})"
+    )
+    data, geometry, st = scene_self_masks(world)
+    print(f"{'':22s} {'LiDAR px on body':>17s} {'(pixels)':>9s} {'label covers body':>18s}")
+    print("-" * 70)
+    ok = True
+    for name, masks in (("stored", None), ("masked (data)", data), ("masked (geometry)", geometry)):
+        lid, n_px, cover = _inside(rows, truth, masks)
+        print(f"{name:22s} {lid:17.4f} {n_px:9d} {cover:18.4f}")
+        if masks is not None:
+            ok &= n_px == 0 and cover == 0.0
+    print("-" * 70)
+    iou = st["iou"]
+    print(
+        f"data masks: IoU with the true body {np.mean(iou):.3f} (min {np.min(iou):.3f}, {len(iou)} scene cameras)"
+        f"; share of the image masked on cameras without a body {st['other_share']:.4f}; "
+        f"cost {st['ms_per_scene']:.0f} ms per scene, {st['ms_per_image']:.1f} ms per image"
+        if iou
+        else "data masks: no body camera"
+    )
+    for line in st["refused"]:
+        print(f"  no data mask for {line}")
+    print(f"ego body masked (no LiDAR pixel, no label inside the true body): {'PASS' if ok else 'FAIL'}")
+    for source in rerun:
+        t0 = time.perf_counter()
+        rows2 = selfmasked_build(req, {"data": data, "geometry": geometry}[source])
+        by_path2 = {r["image_path"]: r for r in rows2}
+        print()
+        print(
+            f"with self-masking ({source} masks applied in-process where the pipeline will apply them; "
+            f"{time.perf_counter() - t0:.0f} s); ego-body images count as clean:"
+        )
+        ok &= print_table(score(by_path2, injected, clean_patterns=(EGO_BODY,)), head)
+        lid, n_px, cover = _inside([r for r in rows2 if r["image_path"] in truth], truth, None)
+        print(f"stored by that run: LiDAR px on body {lid:.4f} ({n_px} pixels), label covers body {cover:.4f}")
+    return ok
 
 
 def run_recipe(out: Path, base: Path, recipe: str, rows: list[dict[str, Any]]) -> tuple[dict, dict, str, str]:
@@ -155,6 +420,14 @@ def main() -> int:
         help="comma-separated METRIC=P%% drops to measure one by one ('' for none)",
     )
     ap.add_argument("--reuse", action="store_true", help="reuse the world and labels under --out if present")
+    ap.add_argument("--collapse-share", type=float, default=0.05, help="share of images with far-depth outliers")
+    ap.add_argument("--no-ego-body", action="store_true", help="a world without the ego body in CAM_BACK")
+    ap.add_argument(
+        "--selfmask-rerun",
+        default="geometry",
+        help="comma-separated self-mask sources (geometry, data) to re-run the build with in-process ('' for none; "
+        "default geometry, what [selfmask] mode = auto gives the synthetic world)",
+    )
     args = ap.parse_args()
     if args.quick:
         args.scenes, args.samples = 3, 3
@@ -167,7 +440,13 @@ def main() -> int:
         world = next(base.glob("*/truth/injections.json")).parent.parent
     else:
         world = generate_world(
-            base, scenes=args.scenes, samples=args.samples, seed=args.seed, inject_share=args.share
+            base,
+            scenes=args.scenes,
+            samples=args.samples,
+            seed=args.seed,
+            inject_share=args.share,
+            ego_body=not args.no_ego_body,
+            collapse_share=args.collapse_share,
         ).root
     t_world = time.perf_counter() - t0
     req = BuildRequest(
@@ -187,7 +466,8 @@ def main() -> int:
 
     cols = ["image_path", "accepted", "reasons", "patterns", "error", *RULE_INPUTS]
     rows = read_build(out, columns=cols).to_pylist()  # label columns joined with the verdicts
-    injected = {r["image_path"]: r["pattern"] for r in json.loads((world / "truth" / "injections.json").read_text())}
+    inj_records = json.loads((world / "truth" / "injections.json").read_text())
+    injected = {r["image_path"]: r["pattern"] for r in inj_records}
     by_path = {r["image_path"]: r for r in rows}
     missing = sorted(set(injected) - set(by_path))
     if missing:
@@ -195,33 +475,23 @@ def main() -> int:
         return 2
     errors = [r for r in rows if r["error"] is not None]
 
+    n_class = Counter(injected.values())
     print(
         f"world: {args.scenes} scenes x {args.samples} samples x 6 cameras = {len(rows)} images, seed {args.seed}, "
-        f"{len(injected)} injected ({args.share:.0%}); generate {t_world:.1f} s, build {t_build:.1f} s "
-        f"({args.workers} workers); {len(errors)} error rows"
+        f"{sum(n_class[p] for p in 'abcde')} with (a)-(e) ({args.share:.0%}), {n_class[COLLAPSE]} collapse, "
+        f"{sum(bool(r.get('ego_body')) for r in inj_records)} showing the ego body; generate {t_world:.1f} s, "
+        f"build {t_build:.1f} s ({args.workers} workers); {len(errors)} error rows"
     )
+    if collapse_key() is None:
+        print(f"(the filter has no rule {COLLAPSE_RULE!r} yet: the collapse row lists the rules that fire, recall n/a)")
     print()
     head = (
         f"{'pattern':8s} {'injected':>8s} {'recall':>7s} {'attrib':>7s} {'sole':>7s} {'rejected':>8s}  "
         "top rules (patterns blamed)"
     )
-    print(head)
-    print("-" * 100)
-    s = score(by_path, injected)
     ok = True
-    for pat, p in s["patterns"].items():
-        ok &= bool(p["n"]) and p["recall"] >= TARGETS["recall"] and p["sole"] >= TARGETS["attribution"]
-        print(
-            f"({pat})      {p['n']:8d} {p['recall']:7.3f} {p['attrib']:7.3f} {p['sole']:7.3f} {p['rejected']:8d}  "
-            f"{', '.join(f'{k} {v}' for k, v in p['rules'])} ({', '.join(f'{k}:{v}' for k, v in p['blamed'])})"
-        )
-    ok &= s["false_rejection"] <= TARGETS["false_rejection"]
-    print("-" * 100)
-    print(
-        f"clean    {s['clean']:8d}  false rejection {s['false_rejection']:.3f} ({s['false_rejected']} images"
-        + (f": {', '.join(f'{k} {v}' for k, v in s['false_rules'])}" if s["false_rules"] else "")
-        + ")"
-    )
+    s = score(by_path, injected)
+    ok &= print_table(s, head)
 
     accepted = [r["image_path"] for r in rows if r["accepted"] and r["error"] is None]
     full = {r["image_path"]: r for r in read_build(out, columns=["image_path", "depth"]).to_pylist()}
@@ -237,6 +507,7 @@ def main() -> int:
     mean_abs_rel = float(np.nanmean(per_img)) if per_img else float("nan")
     worst = float(np.nanmax(per_img)) if per_img else float("nan")
     ok &= mean_abs_rel <= TARGETS["abs_rel"]
+    ok_main = ok
     print(
         f"accepted {len(accepted):8d}  AbsRel vs truth {mean_abs_rel:.4f} per image (pooled {tot / max(npx, 1):.4f}, "
         f"worst image {worst:.4f}); injected images accepted: {dict(leaked) or 'none'}"
@@ -244,8 +515,15 @@ def main() -> int:
     print()
     print(
         f"targets: recall >= {TARGETS['recall']}, sole attribution >= {TARGETS['attribution']}, false rejection <= "
-        f"{TARGETS['false_rejection']}, accepted AbsRel <= {TARGETS['abs_rel']}: {'PASS' if ok else 'FAIL'}"
+        f"{TARGETS['false_rejection']}, accepted AbsRel <= {TARGETS['abs_rel']}: {'PASS' if ok_main else 'FAIL'}"
     )
+
+    # --- the ego body: stored LiDAR and labels inside the true body region, then masked --------------
+    if any(r.get("ego_body") for r in inj_records):
+        rerun = [x.strip() for x in args.selfmask_rerun.split(",") if x.strip()]
+        if set(rerun) - {"data", "geometry"}:
+            raise SystemExit(f"--selfmask-rerun takes data and/or geometry, not {args.selfmask_rerun!r}")
+        ok &= report_ego_body(world, out, inj_records, rerun, head, injected, req)
 
     # --- the calibrate recipe ---------------------------------------------------------------------
     judged, cal, cal_out, cal_err = run_recipe(out, base, args.recipe, rows)
@@ -260,10 +538,10 @@ def main() -> int:
     print(f"{'pattern':8s} {'injected':>8s} {'recall before':>14s} {'recall after':>13s} {'sole after':>11s}")
     print("-" * 60)
     kept = True
-    for pat in PATTERNS:
+    for pat in s["patterns"]:
         a, b = s["patterns"][pat], s2["patterns"][pat]
         kept &= not (b["recall"] < a["recall"])
-        print(f"({pat})      {a['n']:8d} {a['recall']:14.3f} {b['recall']:13.3f} {b['sole']:11.3f}")
+        print(f"{label_of(pat):8s} {a['n']:8d} {a['recall']:14.3f} {b['recall']:13.3f} {b['sole']:11.3f}")
     print("-" * 60)
     print(
         f"clean    {s['clean']:8d}  false rejections before {s['false_rejected']} ({s['false_rejection']:.3f}), "
@@ -298,8 +576,8 @@ def main() -> int:
                 },
                 injected,
             )
-            rec = {q: d["recall"] for q, d in sw["patterns"].items()}
-            lost = ", ".join(f"{q} {rec[q]:.2f}" for q in PATTERNS if rec[q] < s["patterns"][q]["recall"]) or "-"
+            rec = {q: d["recall"] for q, d in sw["patterns"].items() if d["scored"] and d["n"]}
+            lost = ", ".join(f"{q} {rec[q]:.2f}" for q in rec if rec[q] < s["patterns"][q]["recall"]) or "-"
             keys = ", ".join(f"{k} {prop.thresholds[k]:.4g}" for k in prop.proposed)
             if len(prop.proposed) > 2:
                 keys = f"{len(prop.proposed)} thresholds"
