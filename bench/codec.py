@@ -12,7 +12,8 @@ pixels every codec stores, see ``labelgen.manifests.codec``):
   1600x900, the smooth output of a real network (MoGe-2 predicts at about that size);
 * ``lidar``: the projected sparse LiDAR images of both worlds (``lidar_depth``).
 
-Codecs: those of ``output.depth_codec`` (png16, jpegls, jpegxl, log16, lerc) plus reference
+Codecs: those of ``output.depth_codec`` (png16, jpegls, jpegxl, log16, lerc), the ``lidar_depth``
+column's ``sparse-u16`` (``output.lidar_codec``: the occupied pixels only), plus reference
 variants that are not options: ``png16-l6`` (zlib level 6, no RLE strategy), ``lerc-abs`` (LERC
 on metres with the png16 bound, max error 1/512 m), ``log16-jls`` (the log16 layout with a
 JPEG-LS payload instead of PNG), ``jpegxl-e3`` / ``jpegxl-e7`` (JPEG-XL lossless of the png16
@@ -130,6 +131,9 @@ def codecs(names: list[str] | None) -> dict[str, tuple[Encoder, Decoder, bool]]:
             lambda b, n=name: C.decode_depth(b, n),
             C.codec_available(name),
         )
+    sparse = getattr(C, "SPARSE_CODEC", None)  # the lidar_depth column's own codec (output.lidar_codec)
+    if sparse:
+        out[sparse] = (lambda d, s: C.encode_depth(d, sparse), lambda b: C.decode_depth(b, sparse), True)
     out["png16-l6"] = (_png_l6, C.decode_depth_png16, True)
     out["lerc-abs"] = (_lerc_abs, _lerc_abs_decode, have_ic)
     out["log16-jls"] = (_log16_jls, _log16_jls_decode, have_ic)
