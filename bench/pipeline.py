@@ -1,6 +1,6 @@
 """Pipeline throughput: model-only inference vs the full per-scene pipeline with the same model,
-plus serial per-stage costs (``--stages``: read, decode, LiDAR load, projection, model, encode
-depth, encode LiDAR, alignment, metrics, verdict, shard write; CPU ms per image).
+plus serial per-stage CPU costs (``--stages``: CPU ms per image of every stage, next to the JPEG
+decode of the same run).
 
 The point: when the model is the bottleneck (a GPU running MoGe-2), the rest of the pipeline
 (decode, projection, alignment, encoding, writing) must hide behind it, so the full pipeline
@@ -10,9 +10,19 @@ releases the GIL, around the sim / brightness model). The stage table times the 
 without the sleep.
 
     .venv/bin/python bench/pipeline.py                          # demo world, slow model, 40 ms/img
-    .venv/bin/python bench/pipeline.py --width 1600 --height 900 --scenes 1 --samples 4 --stages
-    .venv/bin/python bench/pipeline.py --root PATH/TO/nuscenes --stages   # a real nuScenes layout
+    .venv/bin/python bench/pipeline.py --width 1600 --height 900 --scenes 1 --samples 4 --stages-only \\
+        --one-core --label-long-side 0,518                      # CPU per stage, full size and 518
+    .venv/bin/python bench/pipeline.py --root PATH/TO/nuscenes --stages-only --one-core --label-long-side 0,518
     .venv/bin/python bench/pipeline.py --model moge:/tmp/moge.pt --device cuda --fp16   # on a GPU
+
+``--stages`` runs every stage serially on one thread with the pipeline's own functions and reports
+CPU time (``time.process_time``: every thread of the process, so a library's helper threads count)
+per image, the fastest of ``--stage-repeat`` passes per stage. ``--one-core`` also pins the
+libraries to one thread (OPENBLAS/OMP/NUMBA threads 1, ``cv2.setNumThreads(1)``, torch 1 thread,
+LABELGEN_FINISH_THREADS=1): CPU per image on one core. ``--label-long-side 0,518`` measures each
+stored size in the same run (one column each; 0 = full resolution). The table ends with the CPU per
+image without the model and its ratio to the JPEG decode of the same run, and the shard bytes per
+image (dense depth and LiDAR blobs separately).
 
 A ``--root`` that does not exist is reported and skipped (exit 0), so scripts can pass an
 optional dataset.
@@ -20,35 +30,72 @@ optional dataset.
 
 from __future__ import annotations
 
-import argparse
+import os
 import sys
-import tempfile
-import time
-from pathlib import Path
 
-import numpy as np
+if "--one-core" in sys.argv:  # before numpy / numba / cv2 read them
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ[_var] = "1"
+    os.environ["LABELGEN_FINISH_THREADS"] = "1"
 
-from labelgen.build import select_scenes
-from labelgen.config import Config
-from labelgen.depth.base import DepthInput, DepthOutput
-from labelgen.manifests.shards import shard_path, write_shard
-from labelgen.pipeline import iter_scene_rows
-from labelgen.scene_task import BuildRequest, judge_columns, open_adapter
+import argparse  # noqa: E402
+import functools  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
-EXTRA = ("metrics_lidar", "align_selection")  # "of which" rows, not part of the total
+import numpy as np  # noqa: E402
+
+from labelgen.build import select_scenes  # noqa: E402
+from labelgen.config import Config  # noqa: E402
+from labelgen.depth.base import DepthInput, DepthOutput  # noqa: E402
+from labelgen.manifests.shards import shard_path, write_shard  # noqa: E402
+from labelgen.pipeline import iter_scene_rows  # noqa: E402
+from labelgen.scene_task import BuildRequest, judge_columns, open_adapter  # noqa: E402
+
+# Stages in pipeline order; "of which" rows (timed on their own, not part of the total) are indented.
 STAGES = (
     "read",
     "decode",
     "lidar_load",
     "projection",
-    "model",
-    "alignment",
-    "encode_depth",
     "encode_lidar",
-    "metrics",
+    "model",
+    "finish",
     "verdict",
     "shard_write",
 )
+OF_WHICH = {
+    "encode_lidar": ("lidar_resample",),
+    "finish": (
+        "alignment",
+        "aligned_image",
+        "resample_depth",
+        "encode_depth",
+        "metrics",
+        "metrics_image",
+        "metrics_fit",
+    ),
+}
+LABELS = {
+    "read": "read (file bytes)",
+    "decode": "JPEG decode (+ BGR->RGB)",
+    "lidar_load": "LiDAR load (per frame)",
+    "projection": "projection (z-buffer, see-through)",
+    "encode_lidar": "encode LiDAR (resample + codec)",
+    "lidar_resample": "of which re-projection to the label size",
+    "model": "model (CPU stand-in, + validation)",
+    "finish": "finish (label_image)",
+    "alignment": "of which alignment (align.fit)",
+    "aligned_image": "of which aligned image",
+    "resample_depth": "of which resample to the label size",
+    "encode_depth": "of which encode depth (codec)",
+    "metrics": "of which metrics (compute_metrics)",
+    "metrics_image": "of which exposure + sharpness",
+    "metrics_fit": "of which fit checks (8 split fits)",
+    "verdict": "verdict (per scene)",
+    "shard_write": "shard write (Parquet)",
+}
 
 
 class BrightnessModel:
@@ -146,137 +193,143 @@ def model_only(model, inputs: list[DepthInput], repeat: int) -> tuple[int, float
 def full_pipeline(out: Path, adapter, scenes, model, cfg, repeat: int, write: bool) -> tuple[int, float]:
     (out / "shards").mkdir(parents=True, exist_ok=True)
     next(iter(iter_scene_rows(adapter, scenes[0], model, cfg)))  # warm-up
+    meta = {"config": cfg.to_dict()}  # the codecs recorded are the config's
     t0 = time.perf_counter()
     n = 0
     for _ in range(repeat):
         for scene in scenes:
             rows = iter_scene_rows(adapter, scene, model, cfg)
             if write:
-                n += write_shard(shard_path(out, scene.id), (r.label_row() for r in rows), {"scene": scene.id}).rows
+                path = shard_path(out, scene.id)
+                n += write_shard(path, (r.label_row() for r in rows), {**meta, "scene": scene.id}).rows
             else:
                 n += sum(1 for _ in rows)
     return n, time.perf_counter() - t0
 
 
-def stage_costs(adapter, scenes, model, cfg, out: Path, repeat: int = 3) -> tuple[list[tuple[str, float]], int, float]:
-    """Serial per-stage timings (ms per image) with the pipeline's own functions, on one thread.
+@functools.lru_cache(maxsize=1)
+def _warm_kernels() -> None:
+    """Compile / load the numba kernels once (their first call is seconds, not part of any stage)."""
+    from labelgen.resample import aligned_depth, resample_depth
 
-    One untimed pass over the first frame first (numba, cv2 and ROE warm-up), then ``repeat``
+    d = np.ones((8, 8), np.float32)
+    resample_depth(aligned_depth(d, d > 0, 1.0, 0.0), 4, 4)
+
+
+def stage_costs(adapter, scenes, model, cfg, out: Path, repeat: int = 3) -> tuple[dict[str, float], int, dict]:
+    """Serial per-stage CPU ms per image with the pipeline's own functions, on one thread.
+
+    One untimed pass over the first frame first (numba, cv2 and fit warm-up), then ``repeat``
     passes over every image; each stage reports its fastest pass (the least disturbed by other
-    jobs on a shared machine)."""
+    jobs on a shared machine). Returns (ms per image by stage, images, bytes per image)."""
+    _warm_kernels()
     first = next(iter(adapter.frames(scenes[0].id)))
     _stage_pass(scenes[0], [first], model, cfg)
     best: dict[str, float] = {}
+    sizes: dict = {}
+    n_img = 0
     for _ in range(max(1, repeat)):
-        t, n_img, size = _stage_pass_all(adapter, scenes, model, cfg, out)
+        t, n_img, sizes = _stage_pass_all(adapter, scenes, model, cfg, out)
         best = {k: min(v, best.get(k, v)) for k, v in t.items()}
-    return [(k, 1000.0 * v / max(1, n_img)) for k, v in best.items()], n_img, size / max(1, n_img)
+    return {k: 1000.0 * v / max(1, n_img) for k, v in best.items()}, n_img, sizes
 
 
 def _stage_pass_all(adapter, scenes, model, cfg, out: Path):
-    total = dict.fromkeys((*STAGES, *EXTRA), 0.0)
+    total: dict[str, float] = {}
     n_img = 0
     rows: list = []
     for scene in scenes:
         t, n, scene_rows = _stage_pass(scene, list(adapter.frames(scene.id)), model, cfg)
-        for k in total:
-            total[k] += t[k]
+        for k, v in t.items():
+            total[k] = total.get(k, 0.0) + v
         n_img += n
         rows.extend(scene_rows)
-    t0 = time.perf_counter()
-    write_shard(out / "stage-bench.parquet", rows, {"bench": True})
-    total["shard_write"] = time.perf_counter() - t0
-    return total, n_img, (out / "stage-bench.parquet").stat().st_size
-
-
-def _align_selection(lidar, depth, mask) -> None:
-    """The pixel selection of the alignment (model depth and LiDAR where both exist), timed on its
-    own as the "of which" row of the alignment stage: a gather at the LiDAR pixels (sparse form)
-    or a scan of the dense image."""
-    if isinstance(lidar, np.ndarray):
-        sel = (lidar > 0) & mask & np.isfinite(depth)
-        depth[sel], lidar[sel]
-    else:
-        d = lidar.gather(depth)
-        keep = lidar.gather(mask) & np.isfinite(d)
-        d[keep], lidar.depth[keep]
-
-
-def _lidar_metrics(lidar, mask, aligned) -> None:
-    """The LiDAR part of compute_metrics (overlap, abs_rel/delta1, lidar_points, uv_spread), timed
-    on its own as the "of which" row of the metrics stage."""
-    from labelgen.filters import metrics as M
-
-    M.overlap(mask, lidar)
-    M.depth_errors(aligned, lidar)
-    len(lidar)
-    M.uv_spread(lidar)
+    path = out / "stage-bench.parquet"
+    depth_bytes = sum(len(r["depth"]) for r in rows if r["depth"] is not None)
+    lidar_bytes = sum(len(r["lidar_depth"]) for r in rows if r["lidar_depth"] is not None)
+    t0 = time.process_time()
+    write_shard(path, rows, {"bench": True, "config": cfg.to_dict()})
+    total["shard_write"] = time.process_time() - t0
+    n = max(1, n_img)
+    sizes = {"shard": path.stat().st_size / n, "depth": depth_bytes / n, "lidar": lidar_bytes / n}
+    return total, n_img, sizes
 
 
 def _stage_pass(scene, frames, model, cfg):
-    """Stages of one scene's ``frames``; returns (seconds per stage, images, label rows)."""
+    """Stages of one scene's ``frames``; returns (CPU seconds per stage, images, label rows)."""
+    from labelgen import align
     from labelgen.depth.base import predict_checked
-    from labelgen.filters.metrics import compute_metrics
-    from labelgen.manifests.codec import encode_depth_png16
-    from labelgen.manifests.records import Alignment, Metrics
-    from labelgen.pipeline import SceneSettings, _base_record, align_depth, decode_image, project_lidar
+    from labelgen.filters import metrics as M
+    from labelgen.manifests.codec import encode_depth
+    from labelgen.pipeline import (
+        PendingImage,
+        SceneSettings,
+        _base_record,
+        align_depth,
+        decode_image,
+        encode_lidar,
+        label_image,
+        project_lidar,
+    )
+    from labelgen.resample import aligned_depth, resample_depth, resample_sparse
     from labelgen.thresholds import thresholds_for
 
     inner = getattr(model, "inner", model)  # the stage table times the model without the bench's sleep
-    t = dict.fromkeys((*STAGES, *EXTRA), 0.0)
+    t: dict[str, float] = dict.fromkeys((*STAGES, *(k for v in OF_WHICH.values() for k in v)), 0.0)
     n_img = 0
     records = []
-    clock = time.perf_counter
+    clock = time.process_time
     settings = SceneSettings.from_config(cfg)
-    for frame in frames:
+    fit = functools.partial(
+        align.fit, method=settings.align_method, trunc=settings.align_trunc, min_points=settings.align_min_points
+    )
+
+    def timed(name, fn, *a, **k):
         t0 = clock()
-        points = np.asarray(frame.load_points(), np.float64)
-        t["lidar_load"] += clock() - t0
+        out = fn(*a, **k)
+        t[name] += clock() - t0
+        return out
+
+    for frame in frames:
+        points = timed("lidar_load", lambda f=frame: np.asarray(f.load_points(), np.float64))
         pend = []
         for cam in frame.cameras:
-            t0 = clock()
-            data = cam.read_bytes()
-            t1 = clock()
-            img = decode_image(data, cam)
-            t2 = clock()
-            lid = project_lidar(points, cam, settings.projection)  # the kernel's sparse pixels
-            t3 = clock()
-            rec = _base_record(scene, frame, cam)
-            with lid.dense_scratch() as dense:  # as the pipeline does
-                rec.lidar_depth = encode_depth_png16(dense, sparse=True)
-            t4 = clock()
-            t["read"] += t1 - t0
-            t["decode"] += t2 - t1
-            t["projection"] += t3 - t2
-            t["encode_lidar"] += t4 - t3
-            pend.append((rec, img, lid, cam))
-        t0 = clock()
+            data = timed("read", cam.read_bytes)
+            img = timed("decode", decode_image, data, cam)
+            lid = timed("projection", project_lidar, points, cam, settings.projection)  # full resolution
+            rec = _base_record(scene, frame, cam, settings.label_long_side)
+            lg = rec.label_geometry
+            rec.lidar_depth = timed("encode_lidar", encode_lidar, lid, lg, settings.lidar_codec)
+            timed("lidar_resample", resample_sparse, lid, lg.label_width, lg.label_height)
+            pend.append(PendingImage(record=rec, image=img, lidar=lid, camera=cam))
         # the pipeline's model boundary: batching, retries, output validation
-        outs = predict_checked(inner, [DepthInput(img, np.asarray(cam.K), cam.image_path) for _, img, _, cam in pend])
-        t["model"] += clock() - t0
-        for (rec, img, lid, _), out_ in zip(pend, outs):
-            t0 = clock()
-            res, _ = align_depth(out_.depth, out_.mask, lid, settings)
+        outs = timed("model", predict_checked, inner, [p.model_input() for p in pend])
+        for p, o in zip(pend, outs):
+            records.append(timed("finish", label_image, p, o, settings))  # what the finish threads run
+            # "of which": the parts of label_image, again, each on its own
+            res, _ = timed("alignment", align_depth, o.depth, o.mask, p.lidar, settings)
             aligned = None
             if not res.degenerate:
-                aligned = np.where(out_.mask, res.scale * out_.depth + res.shift, 0.0).astype(np.float32)
-                aligned[aligned <= 0] = 0.0
-            t1 = clock()
-            if aligned is not None:
-                rec.depth = encode_depth_png16(aligned)
-            t2 = clock()
-            rec.alignment = Alignment.from_result(res)
-            rec.metrics = Metrics.from_mapping(compute_metrics(img, lid, out_.mask, aligned))
-            t3 = clock()
-            _lidar_metrics(lid, out_.mask, aligned)
-            t4 = clock()
-            _align_selection(lid, out_.depth, out_.mask)
-            t["metrics_lidar"] += t4 - t3
-            t["align_selection"] += clock() - t4
-            t["alignment"] += t1 - t0
-            t["encode_depth"] += t2 - t1
-            t["metrics"] += t3 - t2
-            records.append(rec)
+                aligned = timed("aligned_image", aligned_depth, o.depth, o.mask, res.scale, res.shift)
+                lg = p.record.label_geometry
+                stored = timed("resample_depth", resample_depth, aligned, lg.label_width, lg.label_height)
+                timed("encode_depth", encode_depth, stored, settings.depth_codec)
+            timed(
+                "metrics",
+                lambda p=p, o=o, res=res, aligned=aligned: M.compute_metrics(
+                    M.grey(p.image),  # as label_image: one grey image for exposure and sharpness
+                    p.lidar,
+                    o.mask,
+                    aligned,
+                    model_depth=o.depth,
+                    alignment=res,
+                    fit=fit,
+                    mask_source=o.mask_source,
+                ),
+            )
+            timed("metrics_image", lambda img=p.image: (lambda g: (M.exposure(g), M.sharpness(g)))(M.grey(img)))
+            d, lid = M.fit_pixels(o.depth, o.mask, p.lidar)
+            timed("metrics_fit", M.fit_metrics, d, lid, res, fit)
         n_img += len(pend)
     rows = [r.label_row() for r in records]
     t0 = clock()
@@ -284,6 +337,41 @@ def _stage_pass(scene, frames, model, cfg):
     judge_columns(columns, thresholds_for(cfg.filter, scene.dataset))
     t["verdict"] = clock() - t0
     return t, n_img, rows
+
+
+def _print_stages(results: dict[int, tuple[dict[str, float], int, dict]], w: int, h: int, what: str) -> None:
+    sides = list(results)
+    heads = [f"{'full' if n == 0 else n} ({_size(w, h, n)})" for n in sides]
+    print(f"| {'stage (CPU ms / image)':<44} | " + " | ".join(f"{x:>18}" for x in heads) + " |")
+    print(f"|{'-' * 46}|" + "|".join("-" * 19 + ":" for _ in sides) + "|")
+
+    def row(label: str, values: list[str]) -> None:
+        print(f"| {label:<44} | " + " | ".join(f"{v:>18}" for v in values) + " |")
+
+    for name in STAGES:
+        row(LABELS[name], [f"{results[n][0][name]:.2f}" for n in sides])
+        for sub in OF_WHICH.get(name, ()):
+            indent = "    " if sub.startswith("metrics_") else "  "
+            row(indent + LABELS[sub], [f"{results[n][0][sub]:.2f}" for n in sides])
+    totals = [sum(v for k, v in results[n][0].items() if k in STAGES and k != "model") for n in sides]
+    decode = [results[n][0]["decode"] for n in sides]
+    row("**CPU per image without the model**", [f"**{x:.2f}**" for x in totals])
+    row("**... / JPEG decode of this run**", [f"**{x / d:.2f}x**" for x, d in zip(totals, decode)])
+    fit = [results[n][0]["metrics_fit"] for n in sides]
+    row("... without the fit checks / JPEG decode", [f"{(x - f) / d:.2f}x" for x, f, d in zip(totals, fit, decode)])
+    row("shard bytes / image (KiB)", [f"{results[n][2]['shard'] / 1024:.1f}" for n in sides])
+    row(
+        "  of which depth / lidar_depth blobs (KiB)",
+        [f"{results[n][2]['depth'] / 1024:.1f} / {results[n][2]['lidar'] / 1024:.1f}" for n in sides],
+    )
+    print(f"\n{what}")
+
+
+def _size(w: int, h: int, n: int) -> str:
+    from labelgen.resample import label_size
+
+    lw, lh = label_size(w, h, n)
+    return f"{lw}x{lh}"
 
 
 def main() -> None:
@@ -303,17 +391,35 @@ def main() -> None:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--fp16", action="store_true")
     ap.add_argument("--repeat", type=int, default=2, help="passes over the images per measurement")
-    ap.add_argument("--stages", action="store_true", help="also print serial per-stage costs")
+    ap.add_argument("--stages", action="store_true", help="also print serial per-stage CPU costs")
     ap.add_argument("--stage-repeat", type=int, default=3, help="passes of --stages (each stage: its fastest)")
     ap.add_argument("--stages-only", action="store_true", help="only the per-stage costs (no throughput runs)")
+    ap.add_argument(
+        "--label-long-side",
+        default="0",
+        help="[output] label_long_side; comma-separated values are measured one after another (stage table)",
+    )
+    ap.add_argument("--one-core", action="store_true", help="one thread in every library (CPU per image on one core)")
     args = ap.parse_args()
     if args.root and not Path(args.root).is_dir():
         print(f"skipped: --root {args.root} does not exist")
         return
+    if args.one_core:
+        import cv2
+
+        cv2.setNumThreads(1)
+        try:
+            import torch
+
+            torch.set_num_threads(1)
+        except ImportError:  # pragma: no cover
+            pass
+    sides = [int(x) for x in str(args.label_long_side).split(",") if x.strip()]
 
     root, version, what = open_world(args)
     out = Path(tempfile.mkdtemp(prefix="bench-pipeline-out-"))
     cfg = Config()
+    cfg.output.label_long_side = sides[0]
     req = BuildRequest(dataset="nuscenes", root=str(root), out=str(out), model=args.model, version=version, config=cfg)
     adapter = open_adapter(req)
     scenes = select_scenes(adapter, None, None)
@@ -340,24 +446,22 @@ def main() -> None:
             print(f"| {name:<38} | {n:>6} | {s:>8.2f} | {n / s:>8.1f} | {100 * (n / s) / base:>12.1f}% |")
 
     if args.stages or args.stages_only:
-        stages, n_img, bytes_per_image = stage_costs(adapter, scenes, model, cfg, out, args.stage_repeat)
-        print()
+        results = {}
+        for n in sides:
+            cfg_n = Config()
+            cfg_n.output.label_long_side = n
+            results[n] = stage_costs(adapter, scenes, model, cfg_n, out, args.stage_repeat)
+        n_img = next(iter(results.values()))[1]
         inner = getattr(model, "inner", model).identity.get("backend")
-        print(f"stages: serial, one thread, {n_img} images of {w}x{h}, model {inner}, fastest of {args.stage_repeat}")
-        print(f"| {'stage':<30} | {'ms / image':>10} |")
-        print(f"|{'-' * 32}|{'-' * 12}|")
-        extra = {
-            "alignment": ("align_selection", "of which selection"),
-            "metrics": ("metrics_lidar", "of which LiDAR"),
-        }
-        for name, ms in stages:
-            if name not in EXTRA:
-                print(f"| {name:<30} | {ms:>10.2f} |")
-            if name in extra:
-                key, label = extra[name]
-                print(f"| {name + ': ' + label:<30} | {dict(stages)[key]:>10.2f} |")
-        print(f"| {'total':<30} | {sum(ms for name, ms in stages if name not in EXTRA):>10.2f} |")
-        print(f"\nshard bytes per image: {bytes_per_image / 1024:.1f} KiB")
+        threads = "one core (--one-core)" if args.one_core else "library thread pools at their defaults"
+        print()
+        _print_stages(
+            results,
+            w,
+            h,
+            f"stages: serial, {threads}, {n_img} images of {w}x{h}, model {inner}, CPU time, "
+            f"fastest of {args.stage_repeat} passes",
+        )
     sys.stdout.flush()
 
 

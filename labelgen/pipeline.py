@@ -39,12 +39,12 @@ from labelgen import align
 from labelgen.adapters import Adapter
 from labelgen.config import Config
 from labelgen.depth.base import DepthInput, DepthModel, DepthModelError, DepthOutput, batch_key, predict_checked
-from labelgen.filters.metrics import compute_metrics
+from labelgen.filters.metrics import compute_metrics, grey
 from labelgen.geometry import ProjectionParams, SparseDepth, lidar_depth_sparse, sparse_depth_from_pixels
 from labelgen.manifests.codec import DEFAULT_CODEC, SPARSE_CODEC, encode_depth, encode_depth_png16
 from labelgen.manifests.records import Alignment, ImageGeometry, ImageIdentity, ImageRecord, LabelGeometry, Metrics
 from labelgen.manifests.sparse_codec import encode_sparse
-from labelgen.resample import label_size, resample_depth, resample_sparse, scale_K
+from labelgen.resample import aligned_depth, label_size, resample_depth, resample_sparse, scale_K
 from labelgen.types import Camera, Frame, Scene
 
 __all__ = [
@@ -208,16 +208,14 @@ def label_image(
     rec.mask_source = output.mask_source
     aligned = None
     if not res.degenerate:
-        aligned = np.where(output.mask, res.scale * output.depth + res.shift, 0.0).astype(np.float32)
-        aligned[aligned <= 0] = 0.0
-        # Stored at the label size (resampled once, here); the metrics below stay at full resolution.
-        lg = rec.label_geometry
-        rec.depth = encode_depth(resample_depth(aligned, lg.label_width, lg.label_height), settings.depth_codec)
+        aligned = aligned_depth(output.depth, output.mask, res.scale, res.shift)  # full resolution
+        rec.depth = encode_stored_depth(aligned, rec.label_geometry, settings.depth_codec)
     fit = functools.partial(
         align.fit, method=settings.align_method, trunc=settings.align_trunc, min_points=settings.align_min_points
     )
     metrics = compute_metrics(
-        pending.image,
+        # compute_metrics reads the image only through metrics.grey (exposure, sharpness): convert once
+        grey(pending.image),
         pending.lidar,
         output.mask,
         aligned,
@@ -269,6 +267,13 @@ def _prepare(
     if settings.embed_images:
         rec.image = bytes(data)
     return PendingImage(record=rec, image=image, lidar=lidar, camera=camera)
+
+
+def encode_stored_depth(aligned: np.ndarray, label: LabelGeometry, codec: str = DEFAULT_CODEC) -> bytes:
+    """The ``depth`` blob: the full-resolution aligned depth resampled once to the label size
+    (:func:`labelgen.resample.resample_depth`; unchanged at full resolution), in ``codec``."""
+    height, width = aligned.shape
+    return encode_depth(resample_depth(aligned, label.label_width or width, label.label_height or height), codec)
 
 
 def encode_lidar(lidar: SparseDepth, label: LabelGeometry, codec: str = SPARSE_CODEC) -> bytes:

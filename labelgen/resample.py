@@ -1,7 +1,7 @@
 """Labels at the resolution trainers use: the stored size, its intrinsics, and the two resamplers.
 
 Public: :func:`label_size`, :func:`scale_K`, :func:`target_index`, :func:`resample_depth`,
-:func:`resample_sparse`.
+:func:`resample_sparse`, :func:`aligned_depth`.
 
 ``[output] label_long_side = N`` stores ``depth`` and ``lidar_depth`` with the image's long side at
 ``N`` pixels (0, the default, or ``N`` at or above the long side: the image's own size). Alignment,
@@ -52,7 +52,7 @@ import numpy as np
 
 from labelgen.geometry import SparseDepth
 
-__all__ = ["label_size", "scale_K", "target_index", "resample_depth", "resample_sparse"]
+__all__ = ["label_size", "scale_K", "target_index", "resample_depth", "resample_sparse", "aligned_depth"]
 
 
 def label_size(width: int, height: int, long_side: int) -> tuple[int, int]:
@@ -79,34 +79,35 @@ def target_index(n_src: int, n_dst: int) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _resample_kernel(depth, col_dst, row_dst, dx2, dy2, out):  # pragma: no cover - compiled
+def _resample_kernel(depth, col_dst, row_dst, dx2, dy2, n_cols, out):  # pragma: no cover - compiled
     height, width = depth.shape
     out_h, out_w = out.shape
-    n_all = np.zeros(out_w, np.int64)
     n_valid = np.zeros(out_w, np.int64)
     best = np.empty(out_w, np.float64)
     value = np.zeros(out_w, np.float32)
     r = 0
     for i2 in range(out_h):
-        n_all[:] = 0
         n_valid[:] = 0
         best[:] = np.inf
         value[:] = 0.0
+        r0 = r
         while r < height and row_dst[r] == i2:
             ey = dy2[r]
+            row = depth[r]
             for j in range(width):
-                j2 = col_dst[j]
-                n_all[j2] += 1
-                d = depth[r, j]
+                d = row[j]
                 if d > 0.0:  # NaN is not valid
+                    j2 = col_dst[j]
                     n_valid[j2] += 1
                     e = dx2[j] + ey
                     if e < best[j2]:
                         best[j2] = e
                         value[j2] = d
             r += 1
+        n_rows = r - r0
         for j2 in range(out_w):
-            out[i2, j2] = value[j2] if 2 * n_valid[j2] >= n_all[j2] else 0.0
+            # valid when at least half of the footprint (n_rows x n_cols source pixels) is
+            out[i2, j2] = value[j2] if 2 * n_valid[j2] >= n_rows * n_cols[j2] else 0.0
 
 
 def _centre_offsets2(n_src: int, n_dst: int, dst: np.ndarray) -> np.ndarray:
@@ -135,6 +136,7 @@ def resample_depth(depth: np.ndarray, new_width: int, new_height: int) -> np.nda
         row_dst,
         _centre_offsets2(width, new_width, col_dst),
         _centre_offsets2(height, new_height, row_dst),
+        np.bincount(col_dst, minlength=new_width).astype(np.int64),
         out,
     )
     return out
@@ -169,3 +171,31 @@ def resample_sparse(lidar: SparseDepth, new_width: int, new_height: int) -> Spar
         width=int(new_width),
         height=int(new_height),
     )
+
+
+@numba.njit(cache=True, nogil=True)
+def _aligned_kernel(depth, mask, scale, shift, out):  # pragma: no cover - compiled
+    flat_d = depth.reshape(-1)
+    flat_m = mask.reshape(-1)
+    flat_o = out.reshape(-1)
+    for i in range(flat_d.size):
+        v = np.float32(0.0)
+        if flat_m[i]:
+            v = flat_d[i] * scale + shift  # float32 ops, each rounded (no FMA without fastmath)
+            if v <= 0.0:
+                v = np.float32(0.0)
+        flat_o[i] = v
+
+
+def aligned_depth(depth: np.ndarray, mask: np.ndarray, scale: float, shift: float) -> np.ndarray:
+    """The aligned label at full resolution: ``scale * depth + shift`` (float32 arithmetic) where
+    ``mask``, 0 elsewhere and where it is ``<= 0``. Bitwise the same as
+    ``np.where(mask, scale * depth + shift, 0).astype(np.float32)`` followed by ``a[a <= 0] = 0``
+    (NaN stays NaN), in one pass instead of five (~1 ms instead of ~4 at 1600x900)."""
+    d = np.ascontiguousarray(depth, dtype=np.float32)
+    m = np.ascontiguousarray(mask, dtype=np.bool_)
+    if d.shape != m.shape:
+        raise ValueError(f"depth {d.shape} and mask {m.shape} differ")
+    out = np.empty(d.shape, np.float32)
+    _aligned_kernel(d, m, np.float32(scale), np.float32(shift), out)
+    return out
