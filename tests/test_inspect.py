@@ -47,22 +47,21 @@ def _project_cv2(points_cam: np.ndarray, K: np.ndarray, dist) -> np.ndarray:
     return uv.reshape(-1, 2)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "open3d"])
-def test_ply_has_one_point_per_valid_depth_pixel_and_reprojects_within_half_a_pixel(build, tmp_path, backend):
-    if backend == "open3d" and not ins.open3d_available():
-        pytest.skip("open3d is not installed (pip install 'labelgen[viz]'; it needs libusb-1.0)")
+def test_ply_has_one_point_per_valid_depth_pixel_and_reprojects_within_half_a_pixel(build, tmp_path):
     scene, rows = _scene_rows(build)
     frame = sorted({r["frame_index"] for r in rows})[1]
     frame_rows = [r for r in rows if r["frame_index"] == frame]
-    pts = ins.frame_points(build, scene, frame)
-    ply = tmp_path / f"frame-{backend}.ply"
-    assert ins.write_ply(ply, pts.xyz, pts.rgb, backend=backend) == backend
+    pts = ins.frame_points(build, scene, frame, include_rejected=True)
+    ply = tmp_path / "frame.ply"
+    assert ins.write_ply(ply, pts.xyz, pts.rgb) == ply.stat().st_size
     xyz, rgb = ins.read_ply(ply)
     depths = {r["camera"]: decode_depth_png16(r["depth"]) for r in frame_rows if r["depth"] is not None}
     assert len(depths) >= 2  # several cameras contribute
     assert xyz.shape == (sum(int((d > 0).sum()) for d in depths.values()), 3)
     assert pts.cameras == [r["camera"] for r in frame_rows if r["depth"] is not None]
-    np.testing.assert_allclose(xyz, pts.xyz, rtol=0, atol=1e-9)
+    assert pts.accepted == [bool(r["accepted"]) for r in frame_rows if r["depth"] is not None]
+    np.testing.assert_array_equal(xyz, pts.xyz.astype(np.float32))  # float32 in the file, exactly
+    np.testing.assert_array_equal(rgb, pts.rgb)
     T_world_ref = _reference_pose(rows)
     start = 0
     for cam, count in zip(pts.cameras, pts.counts):
@@ -74,7 +73,7 @@ def test_ply_has_one_point_per_valid_depth_pixel_and_reprojects_within_half_a_pi
         T_world_cam = np.reshape(row["T_world_ego"], (4, 4)) @ np.reshape(row["T_ego_cam"], (4, 4))
         T_cam_ref = np.linalg.inv(T_world_cam) @ T_world_ref
         p_cam = chunk @ T_cam_ref[:3, :3].T + T_cam_ref[:3, 3]
-        np.testing.assert_allclose(p_cam[:, 2], depth[depth > 0], rtol=1e-6, atol=1e-6)  # z is the stored depth
+        np.testing.assert_allclose(p_cam[:, 2], depth[depth > 0], rtol=1e-6, atol=1e-4)  # z: stored depth (float32)
         jj, ii = np.nonzero(depth > 0)  # row-major order, as documented
         uv = _project_cv2(p_cam, np.reshape(row["K"], (3, 3)), row["distortion"])
         err = np.hypot(uv[:, 0] - (ii + 0.5), uv[:, 1] - (jj + 0.5))
@@ -101,9 +100,9 @@ def test_numpy_ply_reads_back_in_open3d(build, tmp_path):
     rng = np.random.default_rng(0)
     xyz = rng.normal(size=(500, 3)) * 20
     rgb = rng.integers(0, 256, size=(500, 3), dtype=np.uint8)
-    ins.write_ply(tmp_path / "a.ply", xyz, rgb, backend="numpy")
+    ins.write_ply(tmp_path / "a.ply", xyz, rgb)
     pcd = o3d.io.read_point_cloud(str(tmp_path / "a.ply"))
-    np.testing.assert_allclose(np.asarray(pcd.points), xyz, atol=0)
+    np.testing.assert_array_equal(np.asarray(pcd.points), xyz.astype(np.float32).astype(np.float64))
     np.testing.assert_array_equal(np.rint(np.asarray(pcd.colors) * 255).astype(np.uint8), rgb)
 
 
@@ -113,7 +112,7 @@ def test_cli_inspect_prints_the_verdict_and_writes_overlays_and_ply(build, tmp_p
     save, ply = tmp_path / "look", tmp_path / "f.ply"
     args = [str(build), "--scene", scene, "--frame", str(rejected["frame_index"])]
     result = CliRunner().invoke(
-        inspect_cmd, [*args, "--camera", rejected["camera"], "--save", str(save), "--ply", str(ply)]
+        inspect_cmd, [*args, "--camera", rejected["camera"], "--save", str(save), "--ply", str(ply), "--quiet"]
     )
     assert result.exit_code == 0, result.output
     assert "rejected: rules " + ", ".join(rejected["reasons"]) in result.output
@@ -122,8 +121,75 @@ def test_cli_inspect_prints_the_verdict_and_writes_overlays_and_ply(build, tmp_p
     pngs = sorted(p.name.rsplit("_", 1)[1] for p in save.glob("*.png"))
     assert pngs == ["depth.png", "error.png", "image.png", "lidar.png"]
     lidar = cv2.imread(str(next(save.glob("*_lidar.png"))))
-    assert lidar.shape[:2] == (rejected["height"], rejected["width"])
+    # The image size plus the colour bar below it.
+    assert lidar.shape[1] == rejected["width"] and rejected["height"] + 20 < lidar.shape[0] < rejected["height"] + 200
+    image = cv2.imread(str(next(save.glob("*_image.png"))))
+    assert image.shape[:2] == (rejected["height"], rejected["width"])
     assert ply.exists() and "points from" in result.output
+
+
+def _ply_header(path: Path) -> list[str]:
+    data = path.read_bytes()
+    return data[: data.index(b"end_header\n")].decode("ascii").splitlines()
+
+
+def _mixed_frame(rows: list[dict]) -> int:
+    """A frame with both accepted images and rejected images that have a dense label."""
+    for f in sorted({r["frame_index"] for r in rows}):
+        fr = [r for r in rows if r["frame_index"] == f]
+        if any(r["accepted"] for r in fr) and any(not r["accepted"] and r["depth"] is not None for r in fr):
+            return f
+    raise AssertionError("the injected demo build should have a frame with accepted and rejected images")
+
+
+def test_cli_ply_writes_accepted_images_only_unless_all_as_float32(build, tmp_path):
+    scene, rows = _scene_rows(build)
+    frame = _mixed_frame(rows)
+    fr = [r for r in rows if r["frame_index"] == frame]
+    n_pts = {r["camera"]: int((decode_depth_png16(r["depth"]) > 0).sum()) for r in fr if r["depth"] is not None}
+    acc = [r["camera"] for r in fr if r["accepted"]]
+    rej = [r["camera"] for r in fr if not r["accepted"] and r["error"] is None]
+    with_label = [r["camera"] for r in fr if r["depth"] is not None]
+    args = [str(build), "--scene", scene, "--frame", str(frame), "--quiet"]
+
+    default, everything = tmp_path / "accepted.ply", tmp_path / "all.ply"
+    result = CliRunner().invoke(inspect_cmd, [*args, "--ply", str(default)])
+    assert result.exit_code == 0, result.output
+    n_acc = sum(n_pts[c] for c in acc)
+    xyz, _ = ins.read_ply(default)
+    assert xyz.shape == (n_acc, 3)
+    header = _ply_header(default)
+    assert [h for h in header if h.startswith("property")] == [
+        "property float x", "property float y", "property float z",
+        "property uchar red", "property uchar green", "property uchar blue",
+    ]  # fmt: skip
+    assert "format binary_little_endian 1.0" in header and f"element vertex {n_acc}" in header
+    assert default.stat().st_size == len(ins.ply_header(n_acc)) + 15 * n_acc
+    line = next(x for x in result.output.splitlines() if x.startswith("ply:"))
+    assert f"{n_acc:,} points from {len(acc)} image" in line
+    assert f"left out: {len(rej)} rejected image" in line and "--all to include" in line
+
+    result = CliRunner().invoke(inspect_cmd, [*args, "--ply", str(everything), "--all"])
+    assert result.exit_code == 0, result.output
+    n_all = sum(n_pts.values())
+    assert n_all > n_acc and ins.read_ply(everything)[0].shape == (n_all, 3)
+    assert everything.stat().st_size == len(ins.ply_header(n_all)) + 15 * n_all
+    line = next(x for x in result.output.splitlines() if x.startswith("ply:"))
+    assert f"{n_all:,} points from {len(with_label)} images" in line and "rejected image (--all" not in line
+    # The library call behind it: the same split, and the cameras named in shard order.
+    pts = ins.frame_points(build, scene, frame)
+    assert pts.cameras == acc and all(pts.accepted) and pts.rejected_left_out == len(rej)
+    pts = ins.frame_points(build, scene, frame, include_rejected=True)
+    assert pts.cameras == with_label and pts.rejected_left_out == 0
+
+
+def test_ply_progress_bar_goes_to_stderr_and_quiet_silences_it(build, tmp_path, capsys):
+    scene, rows = _scene_rows(build)
+    frame = _mixed_frame(rows)
+    ins.frame_points(build, scene, frame, progress=True)
+    assert "image" in capsys.readouterr().err  # tqdm: "... n/n [..., image/s]"
+    ins.frame_points(build, scene, frame, progress=False)
+    assert capsys.readouterr().err == ""
 
 
 def test_read_rows_joins_the_current_verdicts_and_selects_by_verdict(build):

@@ -76,7 +76,7 @@ def verify(out: str, quiet: bool) -> None:
     epilog="""\b
 Examples:
   labelgen inspect /labels/mini --scene scene-0061 --frame 3 --camera CAM_FRONT --save /tmp/look
-  labelgen inspect /labels/mini --scene scene-0061 --frame 3 --ply /tmp/frame3.ply [--view]
+  labelgen inspect /labels/mini --scene scene-0061 --frame 3 --ply /tmp/frame3.ply [--all] [--view]
   labelgen inspect /labels/mini --scene scene-0061 --verdict rejected --save /tmp/look
 """,
 )
@@ -95,15 +95,24 @@ Examples:
     "save",
     type=click.Path(file_okay=False),
     default=None,
-    help="Write the overlay PNGs (image, lidar, depth, error) of each row here.",
+    help="Write the overlay PNGs (image, lidar, depth, error) of each row here, with colour bars "
+    "(metres; magenta = no label).",
 )
 @click.option(
     "--ply",
     type=click.Path(dir_okay=False),
     default=None,
-    help="Export the frame's labelled points (all cameras, ego frame of the scene's first frame) as PLY.",
+    help="Export the labelled points of the frame's accepted images (all cameras, ego frame of the scene's "
+    "first frame) as a binary PLY (float32 x y z, uchar rgb).",
+)
+@click.option(
+    "--all",
+    "include_rejected",
+    is_flag=True,
+    help="--ply/--view: include the frame's rejected images too (default: accepted images only).",
 )
 @click.option("--view", is_flag=True, help="Open the points in the open3d viewer (needs labelgen[viz] and a display).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
 def inspect_cmd(
     out: str,
     scene: str,
@@ -112,7 +121,9 @@ def inspect_cmd(
     verdict: str | None,
     save: str | None,
     ply: str | None,
+    include_rejected: bool,
     view: bool,
+    quiet: bool,
 ) -> None:
     """Print a row's metadata and current verdict, write its overlays, export the frame as a point cloud."""
     from labelgen.audit import inspect as ins
@@ -138,14 +149,14 @@ def inspect_cmd(
             image, why = ins.row_image(row, root)
             if why:
                 click.echo(f"  note: {why}", err=True)
-            overlays, _ = ins.render_overlays(row, image)
+            overlays, legend = ins.render_overlays(row, image)
             stem = f"{scene}_{frame:04d}_{row['camera']}".replace("/", "_")
-            paths = ins.save_overlays(overlays, save, stem)
+            paths = ins.save_overlays(overlays, save, stem, legend=legend)
             click.echo("  overlays: " + ", ".join(str(p) for p in paths.values()))
     if ply or view:
-        pts = ins.frame_points(labels, scene, frame, root)
+        pts = ins.frame_points(labels, scene, frame, root, include_rejected=include_rejected, progress=not quiet)
         if ply:
-            backend = ins.write_ply(ply, pts.xyz, pts.rgb)
-            click.echo(f"ply: {ply} ({pts.xyz.shape[0]} points from {len(pts.cameras)} cameras, {backend})")
+            size = ins.write_ply(ply, pts.xyz, pts.rgb)
+            click.echo(ins.ply_summary(ply, pts, size, include_rejected))
         if view:
             ins.view_points(pts.xyz, pts.rgb, title=f"{scene} frame {frame}")

@@ -162,9 +162,11 @@ def _examples(ctx: AuditContext, fig: Figures) -> list[str]:
     c = ctx.counts
     parts = [
         f"<h2 id=examples>Worst examples per pattern (up to {ctx.n_examples})</h2><p>Panels: image; LiDAR "
-        "points coloured by depth (near = red, far = blue); aligned dense depth on the same scale (black = no "
-        f"label); relative error |aligned - LiDAR| / LiDAR at the LiDAR pixels (dark = 0, yellow &ge; "
-        f"{100 * ctx.error_cap:.0f}%, magenta = no label under the point).</p>"
+        "points coloured by depth (near = red, far = blue); aligned dense depth on the same scale (magenta = no "
+        f"label, a colour the depth scale never uses); relative error |aligned - LiDAR| / LiDAR at the LiDAR "
+        f"pixels (dark = 0, yellow &ge; {100 * ctx.error_cap:.0f}%, magenta = no label under the point). The colour "
+        "bar under each panel gives the scale in metres (or %): it runs from the 1st to the 99th percentile of the "
+        "example's LiDAR depth, and depth outside it (a triangle at that end) is drawn in the end colour.</p>"
     ]
     for p, name in PATTERN_NAMES.items():
         items = ctx.examples.get(p, [])

@@ -1,44 +1,54 @@
 """``labelgen inspect``: one row's metadata and verdict, overlay images, and PLY export of a frame.
 
 Public: :func:`open_scene`, :func:`find_shard`, :func:`read_rows`, :func:`first_frame`,
-:func:`row_image`, :func:`render_overlays`, :func:`describe_row`, :func:`frame_points`,
-:func:`write_ply`, :func:`read_ply`, :func:`view_points`, :func:`open3d_available`,
-:class:`InspectError`, :class:`FramePoints`, ``OVERLAY_KINDS``, ``VERDICTS``.
+:func:`row_image`, :func:`render_overlays`, :func:`overlay_panels`, :func:`save_overlays`,
+:func:`describe_row`, :func:`frame_points`, :func:`write_ply`, :func:`read_ply`, :func:`view_points`,
+:func:`open3d_available`, :class:`InspectError`, :class:`FramePoints`, ``OVERLAY_KINDS``, ``VERDICTS``.
 
 Rows are read through :class:`labelgen.reader.LabelSet` opened on the one scene: label columns
 from its shard joined with its current verdict table, so the verdict shown (and the
 ``accepted``/``rejected``/``error`` selection) is the build's current one, and blobs are read
 only for the rows shown (one row group's column chunk at a time).
 
-Overlays (all (H, W, 3) uint8 RGB at the image's resolution):
+Overlays (all (H, W, 3) uint8 RGB at the stored label size; colours from
+:mod:`labelgen.audit.colormap`):
 
 * ``image``: the camera image (grey when it cannot be read);
-* ``lidar``: the sparse LiDAR depth as dots coloured by depth on the image;
-* ``depth``: the aligned dense depth, same colour scale as ``lidar`` (black = no label);
+* ``lidar``: the sparse LiDAR depth as dots coloured by depth on the image (near = red, far = blue);
+* ``depth``: the aligned dense depth, same colour scale as ``lidar``; magenta
+  (:data:`~labelgen.audit.colormap.NO_LABEL`, a colour the depth map never uses) = no label;
 * ``error``: ``|aligned - lidar| / lidar`` at the LiDAR pixels, as dots on the darkened image
-  (0 = dark blue ... >= ``ERROR_CAP`` = yellow; magenta where LiDAR has no label under it).
+  (0 = dark blue ... >= ``ERROR_CAP`` = yellow; magenta where the LiDAR point has no label under it).
 
-PLY export: every labelled pixel of every camera of a frame, unprojected at its pixel centre with
-``labelgen.geometry.unproject_depth`` (same distortion model as the projection), moved to the
-reference frame of :meth:`labelgen.reader.LabelSet.reference_pose` (the ego frame of the scene's
-first frame: its keyframe ego pose ``frame_T_world_ego``, or where a shard lacks it the pose of the
-frame's first camera row), coloured by the image. Points are written camera by camera in shard row
-order and, within a camera, in row-major pixel order, so a consumer can split them back per camera with
-:attr:`FramePoints.counts`. The PLY is written with open3d when it is installed (``labelgen[viz]``)
-and by a small numpy writer otherwise; both write binary little-endian ``double x y z`` and
-``uchar red green blue``.
+The depth colour range of a row is :func:`labelgen.audit.colormap.depth_range` of its LiDAR depth
+(the dense depth where it has no LiDAR): the 1st to 99th percentile, values outside drawn in the end
+colours. :func:`overlay_panels` adds the colour bars (metres / %, with the no-label swatch) below the
+``lidar``, ``depth`` and ``error`` panels; ``labelgen inspect --save`` and the audit report show
+those panels.
+
+PLY export: every labelled pixel of the *accepted* images of a frame (``include_rejected``: of the
+rejected ones too), unprojected at its pixel centre with ``labelgen.geometry.unproject_depth`` (same
+distortion model as the projection), moved to the reference frame of
+:meth:`labelgen.reader.LabelSet.reference_pose` (the ego frame of the scene's first frame: its
+keyframe ego pose ``frame_T_world_ego``, or where a shard lacks it the pose of the frame's first
+camera row), coloured by the image. Points are written camera by camera in shard row order and,
+within a camera, in row-major pixel order, so a consumer can split them back per camera with
+:attr:`FramePoints.counts`. :func:`write_ply` writes binary little-endian ``float x y z`` (float32:
+coordinates are relative to the scene's first ego frame, so float32 keeps well under a millimetre
+within a few kilometres) and ``uchar red green blue``: 15 bytes a point after the header.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from labelgen.audit import colormap
 from labelgen.errors import LabelgenError
 from labelgen.geometry import inv_T, unproject_depth
 from labelgen.manifests.codec import CodecError, decode_depth
@@ -59,9 +69,14 @@ __all__ = [
     "first_frame",
     "row_image",
     "render_overlays",
+    "overlay_panels",
+    "save_overlays",
     "describe_row",
     "frame_points",
     "write_ply",
+    "ply_header",
+    "ply_summary",
+    "PLY_POINT_BYTES",
     "read_ply",
     "view_points",
     "open3d_available",
@@ -235,24 +250,6 @@ def _decode(blob: bytes | None, what: str) -> np.ndarray | None:
 # --- overlays ------------------------------------------------------------------------------------
 
 
-def _depth_range(lidar: np.ndarray | None, dense: np.ndarray | None) -> tuple[float, float]:
-    """Robust colour range shared by the LiDAR and dense overlays, so their colours compare."""
-    for d in (lidar, dense):
-        if d is not None and np.any(d > 0):
-            lo, hi = np.percentile(d[d > 0], [2, 98])
-            return float(max(lo, 0.1)), float(max(hi, lo + 1e-3))
-    return 1.0, 80.0
-
-
-def _colour(values: np.ndarray, lo: float, hi: float, cmap: int, reverse: bool = False) -> np.ndarray:
-    """(N,) values -> (N, 3) uint8 RGB through an OpenCV colormap."""
-    t = np.clip((values - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
-    if reverse:
-        t = 1.0 - t
-    lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cmap)[:, 0, ::-1]  # BGR -> RGB
-    return lut[np.rint(t * 255).astype(np.int64)]
-
-
 def _paint_dots(canvas: np.ndarray, rows: np.ndarray, cols: np.ndarray, rgb: np.ndarray, radius: int) -> None:
     """Paint square dots of ``radius`` px around each pixel, vectorised over points (one pass per offset)."""
     h, w = canvas.shape[:2]
@@ -279,8 +276,16 @@ def render_overlays(
     if image is None or image.shape[:2] != (h, w):
         image = np.full((h, w, 3), 96, np.uint8)
     radius = dot_radius if dot_radius is not None else max(1, round(w / 800))
-    lo, hi = _depth_range(lidar, dense)
-    legend: dict[str, Any] = {"depth_range_m": (lo, hi), "error_cap": ERROR_CAP, "lidar_pixels": 0}
+    lo, hi = colormap.depth_range(lidar, dense)
+    has_lidar = lidar is not None and bool(np.any(lidar > 0))
+    has_dense = dense is not None and bool(np.any(dense > 0))
+    legend: dict[str, Any] = {
+        "depth_range_m": (lo, hi),
+        "depth_range_from": "lidar" if has_lidar else "depth" if has_dense else "fixed",
+        "error_cap": ERROR_CAP,
+        "lidar_pixels": 0,
+        "no_label_rgb": colormap.NO_LABEL,
+    }
     dim = (image.astype(np.float32) * 0.45).astype(np.uint8)
 
     lidar_img = image.copy()
@@ -292,30 +297,74 @@ def render_overlays(
         # Far first, so near points (drawn last) stay on top where dots overlap.
         order = np.argsort(-z, kind="stable")
         rr, cc, z = rr[order], cc[order], z[order]
-        _paint_dots(lidar_img, rr, cc, _colour(z, lo, hi, cv2.COLORMAP_TURBO, reverse=True), radius)
+        _paint_dots(lidar_img, rr, cc, colormap.colorize_depth(z, lo, hi), radius)
         if dense is not None:
             a = dense[rr, cc]
             has = a > 0
-            rel = np.where(has, np.abs(a - z) / z, 0.0)
-            rgb = _colour(rel, 0.0, ERROR_CAP, cv2.COLORMAP_VIRIDIS)
-            rgb[~has] = (255, 0, 255)
+            rel = np.where(has, np.abs(a - z) / z, np.nan)
+            rgb = colormap.colorize_error(rel, ERROR_CAP)  # NaN (no label under the point): magenta
             # Worst errors drawn last so they are never hidden under good ones.
             o2 = np.argsort(np.where(has, rel, -1.0), kind="stable")
             _paint_dots(err_img, rr[o2], cc[o2], rgb[o2], radius)
             if has.any():
                 legend["median_rel_error"] = float(np.median(rel[has]))
-    depth_img = np.zeros((h, w, 3), np.uint8)
     if dense is not None:
-        valid = dense > 0
-        depth_img[valid] = _colour(dense[valid], lo, hi, cv2.COLORMAP_TURBO, reverse=True)
-        legend["depth_pixels"] = int(valid.sum())
+        depth_img = colormap.colorize_depth(dense, lo, hi)  # no label (0): magenta
+        legend["depth_pixels"] = int((dense > 0).sum())
+    else:  # no dense label at all (degenerate or failed row)
+        depth_img = np.empty((h, w, 3), np.uint8)
+        depth_img[:] = colormap.NO_LABEL
     return {"image": image, "lidar": lidar_img, "depth": depth_img, "error": err_img}, legend
 
 
-def save_overlays(overlays: dict[str, np.ndarray], folder: Path | str, stem: str, max_width: int | None = None) -> dict:
-    """Write each overlay as ``folder/<stem>_<kind>.png`` (downscaled to ``max_width``); returns kind -> path."""
+def overlay_panels(
+    overlays: dict[str, np.ndarray], legend: dict[str, Any], max_width: int | None = None, pad_image: bool = False
+) -> dict[str, np.ndarray]:
+    """The overlays as shown: downscaled to ``max_width`` and with a colour bar below each of
+    ``lidar`` / ``depth`` (metres, the row's ``depth_range_m``) and ``error`` (0 to the cap, in %);
+    the ``depth`` and ``error`` bars show the no-label swatch. ``image`` is left as it is, or with
+    ``pad_image`` gets a blank strip as high as the bars (so panels side by side line up).
+
+    The depth panel is resized with nearest-neighbour sampling (every pixel keeps a colour of the
+    map or the no-label colour); the others with area averaging (dots stay visible).
+    """
+    lo, hi = legend.get("depth_range_m") or colormap.FIXED_DEPTH_RANGE_M
+    cap = float(legend.get("error_cap", ERROR_CAP))
+    out = {}
+    for kind, img in overlays.items():
+        if max_width and img.shape[1] > max_width:
+            scale = max_width / img.shape[1]
+            interp = cv2.INTER_NEAREST if kind == "depth" else cv2.INTER_AREA
+            img = cv2.resize(img, (max_width, max(1, round(img.shape[0] * scale))), interpolation=interp)
+        if kind == "lidar":
+            img = colormap.add_colorbar(img, lo, hi, kind="depth", unit="m", no_label=None, title="depth")
+        elif kind == "depth":
+            img = colormap.add_colorbar(img, lo, hi, kind="depth", unit="m", title="depth")
+        elif kind == "error":
+            img = colormap.add_colorbar(img, 0.0, cap, kind="error", unit="%", title="error")
+        elif kind == "image" and pad_image:
+            bar_h = colormap.colorbar_strip(img.shape[1], lo, hi).shape[0]
+            img = np.concatenate([img, np.full((bar_h, img.shape[1], 3), 255, np.uint8)], axis=0)
+        out[kind] = img
+    return out
+
+
+def save_overlays(
+    overlays: dict[str, np.ndarray],
+    folder: Path | str,
+    stem: str,
+    max_width: int | None = None,
+    legend: dict[str, Any] | None = None,
+) -> dict:
+    """Write each overlay as ``folder/<stem>_<kind>.png`` (downscaled to ``max_width``); returns kind -> path.
+
+    With the ``legend`` of :func:`render_overlays`, the pictures are :func:`overlay_panels` (colour
+    bars below the lidar, depth and error panels, so those PNGs are taller than the image).
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    if legend is not None:
+        overlays = overlay_panels(overlays, legend, max_width)
     paths = {}
     for kind, img in overlays.items():
         if max_width and img.shape[1] > max_width:
@@ -365,8 +414,11 @@ def describe_row(row: dict[str, Any]) -> str:
 class FramePoints:
     """Labelled points of one frame: xyz (N, 3) float64 in the reference ego frame, rgb (N, 3) uint8.
 
-    ``counts[k]`` points come from ``cameras[k]`` (in that order); ``T_world_ref`` is the pose of
-    the reference ego frame (the scene's first frame).
+    ``counts[k]`` points come from ``cameras[k]`` (in that order), whose current verdict is
+    ``accepted[k]``; ``T_world_ref`` is the pose of the reference ego frame (the scene's first
+    frame). ``rejected_left_out``: rejected images of the frame that were not exported (without
+    ``include_rejected``); ``without_label``: images of the frame with no dense label (failed
+    samples, and degenerate rejected ones when rejected images are included).
     """
 
     xyz: np.ndarray
@@ -374,6 +426,9 @@ class FramePoints:
     cameras: list[str]
     counts: list[int]
     T_world_ref: np.ndarray
+    accepted: list[bool] = field(default_factory=list)
+    rejected_left_out: int = 0
+    without_label: int = 0
 
 
 def _mat(values: Any, n: int, what: str) -> np.ndarray:
@@ -383,33 +438,50 @@ def _mat(values: Any, n: int, what: str) -> np.ndarray:
 
 
 def frame_points(
-    out: Path | str | LabelSet, scene: str, frame: int | None = None, root: str | Path | None = None
+    out: Path | str | LabelSet,
+    scene: str,
+    frame: int | None = None,
+    root: str | Path | None = None,
+    include_rejected: bool = False,
+    progress: bool = False,
 ) -> FramePoints:
-    """All labelled pixels of one frame (all cameras) as coloured points; see the module docstring.
+    """The labelled pixels of one frame's accepted images (``include_rejected``: of its rejected
+    images too) as coloured points, all cameras; see the module docstring.
 
     ``frame`` defaults to the scene's first frame. Pixels are coloured by the image when it can be
-    read (embedded or under the dataset root), otherwise grey.
+    read (embedded or under the dataset root), otherwise grey. ``progress``: a tqdm bar over the
+    images. Blobs of the images left out are not read.
     """
+    from tqdm import tqdm
+
     labels = open_scene(out, scene)
     if root is None:
         root = labels.shard_meta(scene).get("root")
     if frame is None:
         frame = first_frame(labels, scene)
-    cols = ["scene", "frame_index", "camera", "width", "height", "K", "distortion", "T_ego_cam", "T_world_ego"]
-    cols += ["label_width", "label_height", "K_label"]
-    rows = read_rows(labels, scene, frame=frame, columns=[*cols, "depth", "image_path", "image"])
     where = labels.shard_file(scene)
-    if not rows:
+    meta = [r for r in _scene_rows(labels, scene) if r["frame_index"] == frame]
+    if not meta:
         raise InspectError(f"{where}: scene {scene!r} has no frame {frame} (frames: {frames_of(labels, scene)})")
+    failed = sum(r["error"] is not None for r in meta)
+    rejected_left_out = 0 if include_rejected else sum(not r["accepted"] and r["error"] is None for r in meta)
+    cols = ["scene", "frame_index", "camera", "width", "height", "K", "distortion", "T_ego_cam", "T_world_ego"]
+    cols += ["label_width", "label_height", "K_label", "accepted", "error"]
+    verdict = None if include_rejected else "accepted"
+    rows = read_rows(labels, scene, frame=frame, columns=[*cols, "depth", "image_path", "image"], verdict=verdict)
+    rows = [r for r in rows if r["error"] is None]  # failed samples carry no label (counted in ``failed``)
     try:
         T_ref_world = inv_T(labels.reference_pose(scene))
     except ReaderError as exc:
         raise InspectError(str(exc)) from None
-    xyz_parts, rgb_parts, cameras, counts = [], [], [], []
-    for row in rows:
+    xyz_parts, rgb_parts, cameras, counts, accepted = [], [], [], [], []
+    without_label = failed
+    bar = tqdm(rows, desc=f"ply {scene} frame {frame}", unit="image", disable=not progress, dynamic_ncols=True)
+    for row in bar:
         what = f"{where.name} frame {frame} camera {row['camera']}"
         depth = _decode(row.get("depth"), f"depth of {what}")
-        if depth is None:  # rejected-as-degenerate or failed rows carry no dense label
+        if depth is None:  # rejected-as-degenerate rows carry no dense label
+            without_label += 1
             continue
         K = _mat(row["K"] if row.get("K_label") is None else row["K_label"], 3, f"{what} K")
         dist = None if row.get("distortion") is None else np.asarray(row["distortion"], np.float64)
@@ -430,9 +502,19 @@ def frame_points(
             rgb_parts.append(np.full((int(valid.sum()), 3), 160, np.uint8))
         cameras.append(row["camera"])
         counts.append(int(valid.sum()))
+        accepted.append(bool(row["accepted"]))
     xyz = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3))
     rgb = np.concatenate(rgb_parts) if rgb_parts else np.zeros((0, 3), np.uint8)
-    return FramePoints(xyz=xyz, rgb=rgb, cameras=cameras, counts=counts, T_world_ref=inv_T(T_ref_world))
+    return FramePoints(
+        xyz=xyz,
+        rgb=rgb,
+        cameras=cameras,
+        counts=counts,
+        T_world_ref=inv_T(T_ref_world),
+        accepted=accepted,
+        rejected_left_out=rejected_left_out,
+        without_label=without_label,
+    )
 
 
 def open3d_available() -> bool:
@@ -444,42 +526,65 @@ def open3d_available() -> bool:
     return True
 
 
-def write_ply(path: Path | str, xyz: np.ndarray, rgb: np.ndarray, backend: str = "auto") -> str:
-    """Write a binary PLY point cloud; returns the backend used (``open3d`` or ``numpy``).
+PLY_POINT_BYTES = 15  # float32 x y z + uchar red green blue
 
-    ``backend``: ``auto`` (open3d when installed), ``open3d`` (error if missing) or ``numpy``.
+
+def ply_header(n: int) -> bytes:
+    """The header :func:`write_ply` writes for ``n`` points (binary little-endian, float xyz, uchar rgb)."""
+    return (
+        "ply\nformat binary_little_endian 1.0\ncomment written by labelgen\n"
+        f"element vertex {int(n)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    ).encode("ascii")
+
+
+def write_ply(path: Path | str, xyz: np.ndarray, rgb: np.ndarray) -> int:
+    """Write a binary little-endian PLY point cloud (``float x y z``, ``uchar red green blue``);
+    returns the file's size in bytes (``len(ply_header(n)) + 15 * n``).
+
+    Coordinates are stored as float32 (see the module docstring); open3d reads the file.
     """
     path = Path(path)
-    xyz = np.ascontiguousarray(xyz, dtype=np.float64).reshape(-1, 3)
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     rgb = np.ascontiguousarray(rgb, dtype=np.uint8).reshape(-1, 3)
     if xyz.shape[0] != rgb.shape[0]:
         raise ValueError(f"write_ply: {xyz.shape[0]} points but {rgb.shape[0]} colours")
-    if backend not in ("auto", "open3d", "numpy"):
-        raise ValueError(f"write_ply: backend must be auto, open3d or numpy, not {backend!r}")
+    if not np.all(np.isfinite(xyz)):
+        raise InspectError(f"{path}: {int((~np.isfinite(xyz)).any(axis=1).sum())} points have non-finite coordinates")
     path.parent.mkdir(parents=True, exist_ok=True)
-    if backend == "open3d" or (backend == "auto" and open3d_available()):
-        if not open3d_available():
-            raise InspectError(f"open3d is not installed; {VIZ_HINT}")
-        import open3d as o3d
-
-        pcd = o3d.geometry.PointCloud()
-        pcd.points = o3d.utility.Vector3dVector(xyz)
-        pcd.colors = o3d.utility.Vector3dVector(rgb.astype(np.float64) / 255.0)
-        if not o3d.io.write_point_cloud(str(path), pcd, write_ascii=False, compressed=False):
-            raise InspectError(f"{path}: open3d could not write the PLY (is the folder writable?)")
-        return "open3d"
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment written by labelgen\n"
-        f"element vertex {xyz.shape[0]}\n"
-        "property double x\nproperty double y\nproperty double z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-    )
-    rec = np.empty(xyz.shape[0], dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("rgb", "u1", (3,))])
+    header = ply_header(xyz.shape[0])
+    rec = np.empty(xyz.shape[0], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "u1", (3,))])
     rec["x"], rec["y"], rec["z"], rec["rgb"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], rgb
-    with open(path, "wb") as fh:
-        fh.write(header.encode("ascii"))
-        fh.write(rec.tobytes())
-    return "numpy"
+    assert rec.dtype.itemsize == PLY_POINT_BYTES
+    try:
+        with open(path, "wb") as fh:
+            fh.write(header)
+            fh.write(rec.tobytes())
+    except OSError as exc:
+        raise InspectError(f"{path}: cannot write the PLY ({exc.strerror or exc}; is the folder writable?)") from None
+    return len(header) + rec.nbytes
+
+
+def _n(k: int, what: str) -> str:
+    return f"{k} {what}" + ("" if k == 1 else "s")
+
+
+def ply_summary(path: Path | str, pts: FramePoints, size: int, include_rejected: bool = False) -> str:
+    """One line: the PLY written (points, images, cameras, size) and the images left out, and why."""
+    n_rej = sum(not a for a in pts.accepted)
+    cams = ", ".join(pts.cameras) or "none"
+    which = (f"{n_rej} rejected" if n_rej else "none rejected") if include_rejected else "accepted"
+    line = (
+        f"ply: {path}: {pts.xyz.shape[0]:,} points from {_n(len(pts.cameras), 'image')} ({which}; {cams}), "
+        f"float32 xyz, {size / 1e6:.1f} MB"
+    )
+    left = []
+    if pts.rejected_left_out:
+        left.append(f"{_n(pts.rejected_left_out, 'rejected image')} (--all to include)")
+    if pts.without_label:
+        left.append(f"{_n(pts.without_label, 'image')} without a label")
+    return line + ("; left out: " + ", ".join(left) if left else "; nothing left out")
 
 
 _PLY_TYPES = {

@@ -129,17 +129,18 @@ def alignment_pngs(ctx: AuditContext) -> dict[str, bytes]:
 def example_pngs(ex: Example, max_width: int = THUMB_WIDTH) -> tuple[dict[str, bytes], dict[str, Any]]:
     """The four overlay panels of an example (image, LiDAR, depth, error) as PNGs, and their legend.
 
+    The panels are :func:`labelgen.audit.inspect.overlay_panels`: at most ``max_width`` wide, with
+    a colour bar below the LiDAR and depth panels (metres, :mod:`labelgen.audit.colormap`; magenta =
+    no label) and below the error panel (%).
+
     Raises :class:`labelgen.audit.inspect.InspectError` when a blob cannot be decoded.
     """
-    from labelgen.audit.inspect import InspectError, render_overlays
+    from labelgen.audit.inspect import InspectError, overlay_panels, render_overlays
 
     w = int(ex.row.get("label_width") or ex.row["width"])  # overlays are drawn at the stored label size
     overlays, legend = render_overlays(ex.row, ex.image, dot_radius=max(1, round(1.5 * w / max_width)))
     out = {}
-    for kind, img in overlays.items():
-        if img.shape[1] > max_width:
-            scale = max_width / img.shape[1]
-            img = cv2.resize(img, (max_width, max(1, round(img.shape[0] * scale))), interpolation=cv2.INTER_AREA)
+    for kind, img in overlay_panels(overlays, legend, max_width, pad_image=True).items():  # with colour bars
         ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
         if not ok:
             raise InspectError(f"cannot encode the {kind} overlay of {ex.row.get('image_path')} as PNG")
