@@ -200,7 +200,8 @@ def _decode_small(camera: Camera, work_width: int) -> np.ndarray:
 
 
 def _work_size(width: int, height: int, work_width: int) -> tuple[int, int]:
-    if width <= work_width:
+    """Frames up to 1.5x the working width are used as they are (a reduced JPEG decode lands there)."""
+    if width <= 1.5 * work_width:
         return int(width), int(height)
     return int(work_width), max(1, int(round(height * work_width / width)))
 
@@ -227,38 +228,51 @@ def masks_from_images(
     # Luma and chroma apart: JPEG stores chroma at half resolution and quantises it coarsely, so a
     # moving, strongly coloured edge (a yellow lane line) next to the body shifts the body's chroma by
     # several levels over a whole block; chroma only has to rule out gross colour changes.
-    stack = np.stack([cv2.cvtColor(im, cv2.COLOR_BGR2YCrCb) for im in small]).astype(np.float32)
-    median = np.median(stack, axis=0)
+    # Frames on the last (contiguous) axis: medians and order statistics over a handful of values per
+    # pixel run several times faster that way than across (N, H, W) planes.
+    ycc = np.stack([cv2.cvtColor(im, cv2.COLOR_BGR2YCrCb) for im in small], axis=-1)  # (h, w, 3, N)
+    raw_luma = ycc[:, :, 0].astype(np.float32)  # (h, w, N)
+    chroma = ycc[:, :, 1:].astype(np.int16)
+    dev_chroma = np.abs(chroma - _median_last(chroma).astype(np.int16)[..., None]).max(axis=2)
+    dev_chroma = dev_chroma.astype(np.float32)
     # Auto exposure scales the body's values with the scene: one gain per frame (on luma), the median
     # ratio over the pixels that are static up to a loose tolerance (within 20 % in every frame).
-    raw_luma = stack[..., 0].copy()
-    tol = np.maximum(params.static_abs, params.static_rel * median[..., 0])
-    dev = np.abs(stack[..., 0] - median[..., 0])
-    loose = (dev <= np.maximum(3.0 * tol, 0.2 * median[..., 0])).all(axis=0) & (median[..., 0] > 10.0)
+    # Two passes (the second on the pixels that the first gains make static within three times the
+    # tolerance); the gains are kept only if they make more textured pixels static than no gains do
+    # (a featureless sky whose brightness drifts must not impose its drift on the body).
+    med = _median_last(raw_luma)
+    tol = np.maximum(params.static_abs, params.static_rel * med)
+    dev = np.abs(raw_luma - med[..., None])
+    plain = (med, tol, dev)
+    loose = (dev <= np.maximum(3.0 * tol, 0.2 * med)[..., None]).all(axis=-1) & (med > 10.0)
     gains = np.ones(n, np.float32)
-    # Two passes: the gains from the loose set, then again from the pixels that the first gains make
-    # static within three times the tolerance (the moving world's chance matches drop out).
     for _ in range(2):
         if loose.sum() < 50:
             break
-        ref = np.median(stack[..., 0], axis=0)[loose]
-        gains = np.array([np.median(ref / np.maximum(y[loose], 1e-3)) for y in raw_luma], np.float32)
-        gains = np.clip(gains, 0.5, 2.0)
-        stack[..., 0] = raw_luma * gains[:, None, None]
-        median = np.median(stack, axis=0)
-        tol = np.maximum(params.static_abs, params.static_rel * median[..., 0])
-        dev = np.abs(stack[..., 0] - median[..., 0])
-        loose = (dev <= 3.0 * tol).all(axis=0) & (median[..., 0] > 10.0)
+        ratios = np.ascontiguousarray((med[loose][:, None] / np.maximum(raw_luma[loose], 1e-3)).T)  # (N, pixels)
+        gains = np.clip(np.median(ratios, axis=1), 0.5, 2.0).astype(np.float32)
+        luma = raw_luma * gains
+        med = _median_last(luma)
+        tol = np.maximum(params.static_abs, params.static_rel * med)
+        dev = np.abs(luma - med[..., None])
+        loose = (dev <= 3.0 * tol[..., None]).all(axis=-1) & (med > 10.0)
+    if not np.all(gains == 1.0):
+        k_static = n - 1 - (n - 1) // 3
+        textured = _gradient(plain[0]) >= params.texture_min
+        with_gain = int(((np.sort(dev, axis=-1)[..., k_static] <= tol) & textured).sum())
+        without = int(((np.sort(plain[2], axis=-1)[..., k_static] <= plain[1]) & textured).sum())
+        if with_gain <= without:
+            gains = np.ones(n, np.float32)
+            med, tol, dev = plain
     stats["gains"] = [round(float(g), 4) for g in gains]
-    dev_chroma = np.abs(stack[..., 1:] - median[..., 1:]).max(axis=-1)
-    dev_max = np.maximum(dev, dev_chroma).max(axis=0)
+    dev_max = np.maximum(dev, dev_chroma).max(axis=-1)
     # One frame in three may depart (a blurred or glaring frame, a drop on the lens): the static test
     # reads the deviation of the (N - 1 - (N - 1) // 3)-th closest frame.
     n_out = (n - 1) // 3
     stats["outlier_frames_allowed"] = n_out
     k = n - 1 - n_out
-    dev_static = np.sort(dev, axis=0)[k]
-    chroma_static = np.sort(dev_chroma, axis=0)[k]
+    dev_static = np.sort(dev, axis=-1)[..., k] if n_out else dev.max(axis=-1)
+    chroma_static = np.sort(dev_chroma, axis=-1)[..., k] if n_out else dev_chroma.max(axis=-1)
     motion = float(np.mean(dev_max > params.change_level))
     stats["motion_share"] = motion
     if motion < params.min_motion_share:
@@ -273,13 +287,10 @@ def masks_from_images(
     # that keep their values (a featureless surface, sky or asphalt, cannot prove it does not move).
     static = ((dev_static <= tol) & (chroma_static <= params.chroma_tol)).astype(np.uint8)
     kernel3 = np.ones((3, 3), np.uint8)
-    g_med = np.ascontiguousarray(median[..., 0])
-    gx = cv2.Sobel(g_med, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-    gy = cv2.Sobel(g_med, cv2.CV_32F, 0, 1, ksize=3) / 8.0
     # The gradient counts only where its whole 3x3 support is static: the edge between a featureless
     # static patch and the moving world is not texture of the patch.
     static_core = cv2.erode(static, kernel3, borderType=cv2.BORDER_REPLICATE) > 0
-    evidence = (np.hypot(gx, gy) >= params.texture_min) & static_core
+    evidence = (_gradient(med) >= params.texture_min) & static_core
     candidates = cv2.morphologyEx(static, cv2.MORPH_OPEN, kernel3)
     n_lab, labels, comp, _ = cv2.connectedComponentsWithStats(candidates, connectivity=8)
     ev_count = np.bincount(labels.ravel(), weights=evidence.ravel(), minlength=n_lab)
@@ -321,6 +332,22 @@ def masks_from_images(
             stats,
         )
     return mask.astype(bool), f"static, textured region at the image border over {n} frames", stats
+
+
+def _gradient(image: np.ndarray) -> np.ndarray:
+    """Gradient magnitude (Sobel 3x3, grey levels per pixel) of a float image."""
+    g = np.ascontiguousarray(image, dtype=np.float32)
+    return np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+
+
+def _median_last(x: np.ndarray) -> np.ndarray:
+    """The median over the last axis (a few frames): a sort of the short contiguous axis is ~15x
+    faster than ``np.median``'s partition there."""
+    s = np.sort(x, axis=-1)
+    n = s.shape[-1]
+    if n % 2:
+        return s[..., n // 2].astype(np.float32)
+    return 0.5 * (s[..., n // 2 - 1].astype(np.float32) + s[..., n // 2].astype(np.float32))
 
 
 def _fill_holes(mask: np.ndarray) -> np.ndarray:
@@ -436,9 +463,18 @@ def file_masks(
     return out
 
 
-def synthetic_ego_body(root: str | Path, scene: str):
-    """The ego body model of a scene of a synthetic world (``root/truth/world.json``, written by
-    :func:`labelgen.synthetic.generate_world`), or ``None`` (not a synthetic world, or no body)."""
+@dataclass(frozen=True)
+class KnownBody:
+    """A body known from geometry: per camera, the mask image rendered from the body model (the
+    synthetic world renders its ego body through each camera and stores the result)."""
+
+    masks: Mapping[str, Path]
+
+
+def synthetic_ego_body(root: str | Path, scene: str) -> KnownBody | None:
+    """The ego body of a scene of a synthetic world (``root/truth/world.json``, written by
+    :func:`labelgen.synthetic.generate_world`, with the body rendered per camera into
+    ``truth/egomask_<scene>_<camera>.png``), or ``None`` (not a synthetic world, or no body)."""
     wj = Path(root) / "truth" / "world.json"
     if not wj.is_file():
         return None
@@ -448,19 +484,17 @@ def synthetic_ego_body(root: str | Path, scene: str):
         return None
     if info.get("generator") != "labelgen.synthetic":
         return None
-    from labelgen.synthetic.egobody import EgoBody
-
     for sc in info.get("scenes", []):
         if sc.get("name") == scene and sc.get("ego_body"):
-            return EgoBody.from_json(sc["ego_body"])
+            cams = (sc["ego_body"].get("cameras") or {}).keys()
+            paths = {c: Path(root) / "truth" / f"egomask_{scene}_{c}.png" for c in cams}
+            return KnownBody({c: p for c, p in paths.items() if p.is_file()})
     return None
 
 
-def geometry_masks(body, cameras: Sequence[Camera]) -> dict[str, SelfMask]:
-    """A known body model (:class:`labelgen.synthetic.egobody.EgoBody`, ego frame) rendered through
-    each camera's ``K`` and ``T_ego_cam`` (pinhole; one camera per name)."""
-    from labelgen.synthetic.egobody import body_mask
-
+def geometry_masks(body: KnownBody, cameras: Sequence[Camera]) -> dict[str, SelfMask]:
+    """The masks of a known body (:class:`KnownBody`) for each camera (one per name); a camera
+    that does not see the body gets an empty mask of the ``geometry`` source."""
     out: dict[str, SelfMask] = {}
     for cam in cameras:
         if cam.name in out:
@@ -468,12 +502,16 @@ def geometry_masks(body, cameras: Sequence[Camera]) -> dict[str, SelfMask]:
         if cam.error is not None:
             out[cam.name] = SelfMask.none(cam.name, cam.width, cam.height, f"camera {cam.name}: {cam.error}")
             continue
-        m = body_mask(body, cam.K, cam.T_ego_cam, cam.width, cam.height)
-        out[cam.name] = SelfMask(cam.name, m, "geometry", "known ego body model rendered through the calibration")
+        path = body.masks.get(cam.name)
+        if path is None:
+            m = np.zeros((cam.height, cam.width), bool)
+            out[cam.name] = SelfMask(cam.name, m, "geometry", "the known ego body is not seen by this camera")
+        else:
+            m = load_mask_file(path, cam.width, cam.height)
+            out[cam.name] = SelfMask(
+                cam.name, m, "geometry", f"known ego body model rendered through the calibration ({path.name})"
+            )
     return out
-
-
-# --- choosing the source, caching ---------------------------------------------------------------
 
 
 def resolve_mode(mode: str, dataset: str, mask_dir: str = "", body_known: bool = False) -> list[str]:

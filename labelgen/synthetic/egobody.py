@@ -77,26 +77,33 @@ def make_ego_body(cams, rng: np.random.Generator) -> EgoBody:
     return EgoBody(ell, _PAINTS[int(rng.integers(len(_PAINTS)))])
 
 
-def _body_world(body: EgoBody) -> sc.World:
-    bld = sc._Builder()
-    for e in body.ellipsoids:
-        bld.add(sc.KIND_ELL, e, sc.MAT_EGO, 1, body.colour)
-    return sc.World(bld.finish(), np.eye(4), 0.0, 0.0, 0.0, 1.0, np.array([0.0, 0.0, 1.0]), 0)
-
-
 def cast_body(body: EgoBody, K: np.ndarray, T_ego_cam: np.ndarray, width: int, height: int) -> BodyHits:
     """The body as seen by a camera (intrinsics ``K``, pose ``T_ego_cam``, pinhole) through its pixel
-    centres; ``t`` is the camera z-depth (rays have unit camera z)."""
+    centres; ``t`` is the camera z-depth (rays have unit camera z). The exact ray-ellipsoid test of the
+    world's ray caster (:func:`labelgen.synthetic.scene.cast_rays`), run on every pixel at once."""
     rays = pixel_rays(np.asarray(K, np.float64), width, height).reshape(-1, 3)
     dirs = rays @ np.asarray(T_ego_cam)[:3, :3].T
     origin = np.asarray(T_ego_cam)[:3, 3]
-    hits = sc.cast_rays(_body_world(body), origin, dirs, 0.0, grid=(height, width))
-    on = np.isfinite(hits.t) & (hits.kind != sc.KIND_GROUND)
-    t = np.where(on, hits.t, np.inf)
+    n = len(dirs)
+    t = np.full(n, np.inf)
+    which = np.full(n, -1)
+    for i, e in enumerate(body.ellipsoids):
+        ti = sc._ell_pairs(np.broadcast_to(origin, (n, 3)), dirs, np.broadcast_to(e, (n, 6)))
+        nearer = ti < t
+        t[nearer] = ti[nearer]
+        which[nearer] = i
+    on = np.isfinite(t)
+    point = np.zeros((n, 3))
+    normal = np.zeros((n, 3))
+    point[on] = origin + t[on, None] * dirs[on]
+    if on.any():
+        e = body.ellipsoids[which[on]]
+        g = (point[on] - e[:, :3]) / e[:, 3:6] ** 2
+        normal[on] = g / np.linalg.norm(g, axis=1, keepdims=True)
     return BodyHits(
         t=t.reshape(height, width),
-        point=np.where(on[:, None], hits.point, 0.0).reshape(height, width, 3),
-        normal=np.where(on[:, None], hits.normal, 0.0).reshape(height, width, 3),
+        point=point.reshape(height, width, 3),
+        normal=normal.reshape(height, width, 3),
     )
 
 
