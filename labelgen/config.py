@@ -95,12 +95,22 @@ class OutputConfig:
 
 
 @dataclass
+class SelfmaskConfig:
+    # Ego-body (self-occlusion) masks (labelgen.selfmask): auto = a supplied mask file, else a known
+    # body model (synthetic world), else from the scene's images where the dataset needs it (DDAD);
+    # data | file | geometry force one source; off disables masking.
+    mode: str = "auto"
+    dir: str = ""  # folder of supplied masks: <dir>/<scene>/<camera>.png or <dir>/<camera>.png
+
+
+@dataclass
 class Config:
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    selfmask: SelfmaskConfig = field(default_factory=SelfmaskConfig)
     # Per-dataset filter thresholds; merged and validated by labelgen.thresholds (see there).
     filter: dict[str, Any] = field(default_factory=dict)
 
@@ -122,6 +132,10 @@ class Config:
             raise ConfigError(f"align.method must be one of {', '.join(methods)}, not {self.align.method!r}")
         if self.align.trunc < 0 or not math.isfinite(self.align.trunc):
             raise ConfigError("align.trunc must be a finite number >= 0 (0 disables truncation)")
+        from labelgen.selfmask import MODES
+
+        if self.selfmask.mode not in MODES:
+            raise ConfigError(f"selfmask.mode must be one of {', '.join(MODES)}, not {self.selfmask.mode!r}")
         if self.model.batch_size < 1:
             raise ConfigError("model.batch_size must be >= 1")
         if self.output.row_group_rows < 1:
@@ -169,7 +183,7 @@ def config_from_dict(data: dict[str, Any]) -> Config:
             continue
         if section not in {f.name for f in dataclasses.fields(cfg)}:
             raise ConfigError(
-                f"unknown config section [{section}]; known: projection, lidar, align, model, output, filter"
+                f"unknown config section [{section}]; known: projection, lidar, align, model, output, selfmask, filter"
             )
         if not isinstance(values, dict):
             raise ConfigError(f"config section [{section}] must be a table")
@@ -226,7 +240,7 @@ def canonical_json(obj: Any) -> str:
 # the stored labels, not their values beyond the codec's error bound (recorded per column in the
 # shard metadata instead; output.lidar_codec likewise). output.label_long_side changes the stored
 # labels' size, so it is hashed.
-LABEL_SECTIONS = ("projection", "lidar", "align")
+LABEL_SECTIONS = ("projection", "lidar", "align", "selfmask")
 LABEL_OUTPUT_KEYS = ("embed_images", "label_long_side")
 
 

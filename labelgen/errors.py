@@ -20,7 +20,8 @@ from __future__ import annotations
 import errno as _errno
 import os
 
-__all__ = ["LabelgenError", "BuildFolderError", "StorageError", "os_error_message"]
+__all__ = [
+    "CodecError","LabelgenError", "BuildFolderError", "StorageError", "os_error_message"]
 
 
 class LabelgenError(Exception):
@@ -97,3 +98,7 @@ class ConfigError(LabelgenError, ValueError):
     Raised by :mod:`labelgen.config` and :mod:`labelgen.thresholds` (re-exported as
     ``labelgen.config.ConfigError``); a ``ValueError`` too, for callers that catch that.
     """
+
+
+class CodecError(LabelgenError, ValueError):
+    """A depth blob does not decode, or a codec name is not known."""

@@ -45,6 +45,7 @@ from labelgen.manifests.codec import DEFAULT_CODEC, SPARSE_CODEC, encode_depth, 
 from labelgen.manifests.records import Alignment, ImageGeometry, ImageIdentity, ImageRecord, LabelGeometry, Metrics
 from labelgen.manifests.sparse_codec import encode_sparse
 from labelgen.resample import aligned_depth, label_size, resample_depth, resample_sparse, scale_K
+from labelgen.selfmask import apply_to_dense, apply_to_sparse, resolve_mode, scene_masks, synthetic_ego_body
 from labelgen.types import Camera, Frame, Scene
 
 __all__ = [
@@ -113,6 +114,7 @@ class PendingImage:
     image: np.ndarray  # (H, W, 3) uint8 RGB
     lidar: SparseDepth  # the LiDAR pixels (row-major flat indices + float32 depths)
     camera: Camera
+    self_mask: np.ndarray | None = None  # the camera's ego-body mask (True = body), or None
 
     def model_input(self) -> DepthInput:
         return DepthInput(image=self.image, K=np.asarray(self.camera.K), image_path=self.camera.image_path)
@@ -209,6 +211,8 @@ def label_image(
     aligned = None
     if not res.degenerate:
         aligned = aligned_depth(output.depth, output.mask, res.scale, res.shift)  # full resolution
+        if pending.self_mask is not None:  # no label on the ego vehicle's body
+            aligned = apply_to_dense(aligned, pending.self_mask)
         rec.depth = encode_stored_depth(aligned, rec.label_geometry, settings.depth_codec)
     fit = functools.partial(
         align.fit, method=settings.align_method, trunc=settings.align_trunc, min_points=settings.align_min_points
@@ -246,8 +250,11 @@ def _prepare(
     points: np.ndarray | None,
     lidar_error: str | None,
     settings: SceneSettings | Config,
+    self_masks: dict[str, Any] | None = None,
 ) -> PendingImage | ImageRecord:
-    """Read and project one camera; returns a PendingImage, or a finished error record."""
+    """Read and project one camera; returns a PendingImage, or a finished error record.
+    ``self_masks``: the scene's ego-body masks by camera (:mod:`labelgen.selfmask`); LiDAR pixels
+    inside a camera's mask are dropped (and its dense label is zeroed there in :func:`label_image`)."""
     settings = SceneSettings.from_config(settings)
     rec = _base_record(scene, frame, camera, settings.label_long_side)
     if camera.error:  # bad calibration/pose record: an error row (its geometry is the identity placeholder)
@@ -263,10 +270,14 @@ def _prepare(
         rec.error = _message(exc, camera.image_path)
         return rec
     lidar = project_lidar(points, camera, settings.projection)  # full resolution: alignment, metrics
+    sm = (self_masks or {}).get(camera.name)
+    body = None if sm is None or sm.empty or sm.shape != (camera.height, camera.width) else sm.mask
+    if body is not None:
+        lidar = apply_to_sparse(lidar, body)
     rec.lidar_depth = encode_lidar(lidar, rec.label_geometry, settings.lidar_codec)
     if settings.embed_images:
         rec.image = bytes(data)
-    return PendingImage(record=rec, image=image, lidar=lidar, camera=camera)
+    return PendingImage(record=rec, image=image, lidar=lidar, camera=camera, self_mask=body)
 
 
 def encode_stored_depth(aligned: np.ndarray, label: LabelGeometry, codec: str = DEFAULT_CODEC) -> bytes:
@@ -320,7 +331,37 @@ class _ProducerFailed:
 _END = object()
 
 
-def _produce(adapter: Adapter, scene: Scene, settings: SceneSettings, out: queue.Queue, stop: threading.Event) -> None:
+def scene_self_masks(adapter: Adapter, scene: Scene, cfg: Config) -> dict[str, Any]:
+    """The ego-body masks of a scene's cameras under ``[selfmask]`` (empty when off or when the
+    dataset needs none); computed once per scene from a sample of its frames and cached."""
+    mode = getattr(getattr(cfg, "selfmask", None), "mode", "off")
+    if mode == "off":
+        return {}
+    mask_dir = cfg.selfmask.dir
+    root = getattr(adapter, "root", None)
+    body = synthetic_ego_body(root, scene.id) if root is not None else None
+    if resolve_mode(mode, scene.dataset, mask_dir, body is not None) == []:
+        return {}
+    frames = list(adapter.frames(scene.id))
+    return scene_masks(
+        frames,
+        scene_key=f"{scene.dataset}|{root}|{scene.id}",
+        dataset=scene.dataset,
+        mode=mode,
+        mask_dir=mask_dir,
+        scene=scene.id,
+        body=body,
+    )
+
+
+def _produce(
+    adapter: Adapter,
+    scene: Scene,
+    settings: SceneSettings,
+    out: queue.Queue,
+    stop: threading.Event,
+    self_masks: dict[str, Any] | None = None,
+) -> None:
     """Prepare thread: read, decode and project every camera of the scene, in order, into ``out``."""
 
     def put(item: Any) -> bool:
@@ -340,7 +381,7 @@ def _produce(adapter: Adapter, scene: Scene, settings: SceneSettings, out: queue
             except Exception as exc:  # noqa: BLE001 - a broken LiDAR file fails the frame's rows only
                 lidar_error = str(exc) or type(exc).__name__
             for camera in frame.cameras:
-                if not put(_prepare(scene, frame, camera, points, lidar_error, settings)):
+                if not put(_prepare(scene, frame, camera, points, lidar_error, settings, self_masks)):
                     return
     except BaseException as exc:  # noqa: BLE001 - re-raised by the consumer, where the old code raised it
         put(_ProducerFailed(exc))
@@ -349,7 +390,12 @@ def _produce(adapter: Adapter, scene: Scene, settings: SceneSettings, out: queue
 
 
 def iter_scene_rows(
-    adapter: Adapter, scene: Scene, model: DepthModel, cfg: Config, progress: ProgressFn | None = None
+    adapter: Adapter,
+    scene: Scene,
+    model: DepthModel,
+    cfg: Config,
+    progress: ProgressFn | None = None,
+    self_masks: dict[str, Any] | None = None,
 ) -> Iterator[ImageRecord]:
     """Records of one scene in (frame, camera) order; model calls are batched across frames.
 
@@ -372,7 +418,10 @@ def iter_scene_rows(
     prepared: queue.Queue = queue.Queue(maxsize=2 * batch_size)
     stop = threading.Event()
     producer = threading.Thread(
-        target=_produce, args=(adapter, scene, settings, prepared, stop), name="labelgen-prepare", daemon=True
+        target=_produce,
+        args=(adapter, scene, settings, prepared, stop, self_masks),
+        name="labelgen-prepare",
+        daemon=True,
     )
     model_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="labelgen-model")
     n_finish = _finish_threads()

@@ -163,9 +163,24 @@ def judge_columns(columns: dict[str, list[Any]], thresholds: dict[str, float]) -
     return rows
 
 
+def _mask_meta(sm: Any) -> dict[str, Any]:
+    """A self mask for the shard metadata: source, reason, share and the mask as a base64 PNG."""
+    import base64
+
+    import cv2
+    import numpy as np
+
+    meta: dict[str, Any] = {"source": sm.source, "reason": sm.reason, "share": round(sm.share, 6)}
+    if not sm.empty:
+        ok, png = cv2.imencode(".png", sm.mask.astype(np.uint8) * 255, [cv2.IMWRITE_PNG_BILEVEL, 1])
+        if ok:
+            meta["png_base64"] = base64.b64encode(png.tobytes()).decode()
+    return meta
+
+
 def build_scene_task(req: BuildRequest, job: SceneJob, progress: Any = None) -> SceneResult:
     """Label one scene and write its shard, verdict table and record. Runs in a worker."""
-    from labelgen.pipeline import iter_scene_rows
+    from labelgen.pipeline import iter_scene_rows, scene_self_masks
 
     scene = job.scene
     counter = {"rows": 0, "errors": 0}
@@ -177,14 +192,22 @@ def build_scene_task(req: BuildRequest, job: SceneJob, progress: Any = None) -> 
     try:
         adapter = open_adapter(req)
         model = open_model(req)
+        masks = scene_self_masks(adapter, scene, req.config)
 
         def rows():
-            for rec in iter_scene_rows(adapter, scene, model, req.config, tick):
+            for rec in iter_scene_rows(adapter, scene, model, req.config, tick, self_masks=masks):
                 counter["rows"] += 1
                 counter["errors"] += rec.error is not None
                 yield rec.label_row()
 
-        label_meta = {**job.label_meta, "dataset": scene.dataset, "split": scene.split, "model": model.identity}
+        label_meta = {
+            **job.label_meta,
+            "dataset": scene.dataset,
+            "split": scene.split,
+            "model": model.identity,
+            # per camera: where its ego-body mask came from, its share of the image, the mask itself
+            "self_masks": {name: _mask_meta(sm) for name, sm in masks.items()},
+        }
         write_scene(
             Path(req.out),
             scene.id,

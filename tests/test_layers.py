@@ -30,7 +30,17 @@ DESIGN = REPO / "docs" / "design.md"
 # level -> modules (names relative to ``labelgen``; "" is the package itself, ``x.*`` a pattern)
 LAYERS: dict[int, list[str]] = {
     0: ["", "errors", "types", "faults"],
-    1: ["_kernels", "geometry", "thresholds", "manifests", "manifests.schema", "manifests.codec"],
+    1: [
+        "_kernels",
+        "geometry",
+        "thresholds",
+        "manifests",
+        "manifests.schema",
+        "manifests.codec",
+        "manifests.sparse_codec",
+        "resample",
+        "selfmask",
+    ],
     2: ["config", "adapters", "adapters.*"],
     3: ["depth", "depth.*", "align"],
     4: ["filters", "filters.rules", "filters.metrics"],

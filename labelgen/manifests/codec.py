@@ -47,7 +47,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from labelgen.errors import LabelgenError
+from labelgen.errors import CodecError
+from labelgen.manifests.sparse_codec import SPARSE_CODEC, decode_sparse_dense, encode_sparse_dense
 
 __all__ = [
     "CODECS",
@@ -89,7 +90,6 @@ CODEC_IDS: dict[str, str] = {
 _BY_ID = {v: k for k, v in CODEC_IDS.items()}
 # The lidar_depth column's codec (labelgen.manifests.sparse_codec): the occupied pixels only. Not one
 # of CODECS (it is no choice for the dense depth), but every function here knows it.
-SPARSE_CODEC = "sparse-u16"
 _NEEDS_IMAGECODECS = frozenset({"jpegls", "jpegxl", "lerc"})
 
 LOG16_MAGIC = b"LGlog16\x00"
@@ -110,9 +110,7 @@ _BOUNDS: dict[str, tuple[float, float]] = {
 }
 
 
-class CodecError(LabelgenError, ValueError):
-    """A depth blob does not decode, or a codec name is not known."""
-
+# CodecError lives in labelgen.errors (the sparse codec raises it too, without importing this module).
 
 class CodecUnavailableError(CodecError):
     """The codec needs an optional package that is not installed."""
@@ -317,8 +315,6 @@ def encode_depth(depth_m: np.ndarray, codec: str = DEFAULT_CODEC, sparse: bool =
     if name == "png16":
         return encode_depth_png16(depth_m, sparse)
     if name == SPARSE_CODEC:
-        from labelgen.manifests.sparse_codec import encode_sparse_dense
-
         return encode_sparse_dense(depth_m)
     if name == "log16":
         return _encode_log16(depth_m, sparse)
@@ -363,7 +359,5 @@ def decode_depth(blob: bytes, codec: str | None = None) -> np.ndarray:
     if found == "lerc":
         return _decode_lerc(bytes(blob))
     if found == SPARSE_CODEC:
-        from labelgen.manifests.sparse_codec import decode_sparse_dense
-
         return decode_sparse_dense(blob)
     return _decode_u16(bytes(blob), found)

@@ -39,8 +39,12 @@ import struct
 import numpy as np
 import pyarrow as pa
 
+from labelgen.errors import CodecError
 from labelgen.geometry import SparseDepth
-from labelgen.manifests.codec import DEPTH_SCALE, SPARSE_CODEC, CodecError
+
+# The codec's name and its quantum: 1/256 m, the same as the dense PNG-16 codec (labelgen.manifests.codec).
+SPARSE_CODEC = "sparse-u16"
+DEPTH_SCALE = 256.0
 
 __all__ = [
     "SPARSE_CODEC",
