@@ -1,109 +1,174 @@
 #!/usr/bin/env bash
-# GPU check for the MoGe-2 backend and the pipelined scene loop. Run from anywhere:
+# GPU check of the pipeline with MoGe-2-sized compute. Run from anywhere:
 #
-#   bash bench/gpu_check.sh                 # on the GPU machine, ~3-5 min (H100)
-#   DEVICE=cpu bash bench/gpu_check.sh      # smoke test of the script itself on CPU (tiny model only)
+#   bash bench/gpu_check.sh            # on a GPU machine: ~5-8 min on one H100 (world generation included)
+#   bash bench/gpu_check.sh --smoke    # CPU, tiny network and world, ~1 min: checks the script itself
 #
-# What it does:
-#   1. builds two randomly initialised MoGe-2 checkpoints in MoGe's own format ({"model_config", "model"}):
-#      a tiny one (ViT-S, 16-64 tokens) and a full-size ViT-L one with MoGe-2's published architecture
-#      (configs/train/v2.json of microsoft/MoGe, plus the normal head of the -normal release). Random
-#      weights cost exactly the compute of the real ones, so images/s is MoGe-2's real throughput;
-#   2. generates one demo world (2 scenes x 10 samples x 6 cameras, 480x270);
-#   3. bench/pipeline.py: model-only vs full-pipeline images/s for each model (fp16 and fp32 for ViT-L),
-#      and the per-stage costs with ViT-L.
+# What it measures (every table is printed with the command that made it):
+#   1. a randomly initialised ViT-L/14 (24 blocks, width 1024, 16 heads, MLP 4096: MoGe-2's backbone) at
+#      3,600 tokens (input 630 x 1120 for 16:9 images, MoGe-2's resolution_level 9), plus a small conv head
+#      to a dense depth + mask output, built with plain torch here and saved as TorchScript (fp16 on the
+#      GPU). Random weights do exactly the arithmetic of trained ones, so images/s is the real cost of the
+#      backbone; it runs through labelgen's TorchScript backend, which resizes the outputs back to the image
+#      size with torch on the GPU (labelgen.depth.torchscript_backend);
+#   2. model-only vs full-pipeline images/s (bench/pipeline.py) on a 1600x900 demo world, labels stored at
+#      label_long_side = 518 and at full resolution;
+#   3. the finish pool's scaling: full-pipeline images/s with LABELGEN_FINISH_THREADS = 1, 2, 4, 8;
+#   4. the per-stage CPU table (bench/pipeline.py --stages-only --one-core) with this model.
+# The MoGe-2 backend itself (moge:PATH) needs the moge package and a checkpoint; when MOGE is set to a
+# checkpoint path it is measured too (model-only vs pipeline).
+#
 # Environment:
-#   PY          python to use (default .venv/bin/python if present, else python3); needs a CUDA torch,
-#               labelgen's dependencies, and the moge + utils3d packages (pure Python)
-#   GPU_PYDEPS  optional folder (relative to the repo) holding moge/ and utils3d/ copied from a dev venv
-#               (cp -r .venv/lib/python3.11/site-packages/{moge,utils3d} build/gpu_pydeps/); put on PYTHONPATH
-#   WORK        scratch folder (default $OUT/labelgen-gpu-check or /tmp/labelgen-gpu-check)
-#   BATCH       batch size (default 8)
+#   PY      python to use (default .venv/bin/python if present, else python3); needs torch (CUDA build on a GPU)
+#   WORK    scratch folder (default $OUT/labelgen-gpu-check, or /tmp/labelgen-gpu-check)
+#   BATCH   batch size (default 8; 2 with --smoke)
+#   DEVICE  cuda (default) or cpu; --smoke forces cpu
+#   MOGE    optional MoGe-2 checkpoint (model.pt) to measure through the moge: backend as well
 set -euo pipefail
 cd "$(dirname "$0")/.."
+SMOKE=0
+for arg in "$@"; do
+  case "$arg" in
+    --smoke) SMOKE=1 ;;
+    *) echo "unknown argument: $arg (use --smoke)" >&2; exit 2 ;;
+  esac
+done
 if [ -z "${PY:-}" ]; then
   if [ -x .venv/bin/python ]; then PY=.venv/bin/python; else PY=python3; fi
 fi
 DEVICE=${DEVICE:-cuda}
 BATCH=${BATCH:-8}
+if [ "$SMOKE" = 1 ]; then DEVICE=cpu; BATCH=2; fi
 WORK=${WORK:-${OUT:-/tmp}/labelgen-gpu-check}
-export PYTHONPATH="$PWD${GPU_PYDEPS:+:$PWD/$GPU_PYDEPS}${PYTHONPATH:+:$PYTHONPATH}"
+[ "$SMOKE" = 1 ] && WORK="$WORK-smoke"
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 mkdir -p "$WORK"
+run() { echo "+ $*" >&2; "$@"; }
+
 echo "== machine"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || echo "nvidia-smi: not available"
-nproc
+echo "CPU cores: $(nproc)"
 
-echo "== checkpoints + demo world (in $WORK)"
-"$PY" - "$WORK" "$DEVICE" <<'EOF'
+echo "== network + demo world (in $WORK)"
+"$PY" - "$WORK" "$DEVICE" "$SMOKE" <<'EOF'
+import json
 import sys
 import time
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
+from torch import nn
 
-work, device = Path(sys.argv[1]), sys.argv[2]
+work, device, smoke = Path(sys.argv[1]), sys.argv[2], sys.argv[3] == "1"
 print("torch", torch.__version__, "| cuda available:", torch.cuda.is_available(),
       "|", torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU")
 if device.startswith("cuda") and not torch.cuda.is_available():
-    sys.exit("torch sees no CUDA GPU: install a CUDA build of torch (or run with DEVICE=cpu for a smoke test)")
-from labelgen.depth.moge import _import_moge_v2
-
-MoGeV2 = _import_moge_v2()
+    sys.exit("torch sees no CUDA GPU: install a CUDA build of torch (or run with --smoke on the CPU)")
 
 
-def stack(dims, out, blocks):
-    return {"dim_in": dims, "dim_out": out, "dim_res_blocks": dims, "num_res_blocks": blocks,
-            "res_block_in_norm": "none", "res_block_hidden_norm": "none",
-            "resamplers": ["conv_transpose"] * 3 + ["bilinear"]}
+class Block(nn.Module):
+    """Pre-norm ViT block (attention through scaled_dot_product_attention: flash kernels on a GPU)."""
+
+    def __init__(self, dim: int, heads: int, mlp: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.n1, self.n2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.qkv, self.proj = nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
+        self.fc1, self.fc2 = nn.Linear(dim, mlp), nn.Linear(mlp, dim)
+
+    def forward(self, x):
+        b, n, c = x.shape
+        q, k, v = self.qkv(self.n1(x)).reshape(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, c)
+        x = x + self.proj(a)
+        return x + self.fc2(F.gelu(self.fc1(self.n2(x))))
 
 
-def config(backbone, feat, layers, dims, tokens, normal):
-    cfg = {
-        "encoder": {"backbone": backbone, "intermediate_layers": layers, "dim_out": dims[0]},
-        "neck": {**stack(dims, None, [0, 2, 2, 2, 0]), "dim_in": [dims[0] + 2, 2, 2, 2, 2]},
-        "points_head": stack(dims, [None, None, None, None, 3], [0, 1, 1, 1, 0]),
-        "mask_head": stack(dims, [None, None, None, None, 1], [0, 1, 1, 1, 0]),
-        "scale_head": {"dims": [feat, feat, feat, 1]},
-        "remap_output": "exp",
-        "num_tokens_range": tokens,
-    }
-    if normal:
-        cfg["normal_head"] = stack(dims, [None, None, None, None, 3], [0, 1, 1, 1, 0])
-    return cfg
+class DepthViT(nn.Module):
+    """Patch-14 ViT + conv head -> (depth, mask) at 8/14 of the input size (the runner resizes them back)."""
+
+    def __init__(self, dim: int, depth: int, heads: int, mlp: int, grid: tuple[int, int]) -> None:
+        super().__init__()
+        self.grid = grid
+        self.embed = nn.Conv2d(3, dim, 14, 14)
+        self.pos = nn.Parameter(torch.randn(1, grid[0] * grid[1], dim) * 0.02)
+        self.blocks = nn.ModuleList(Block(dim, heads, mlp) for _ in range(depth))
+        self.norm = nn.LayerNorm(dim)
+        self.neck = nn.Sequential(
+            nn.Conv2d(dim, 256, 1), nn.ConvTranspose2d(256, 128, 2, 2), nn.GELU(),
+            nn.ConvTranspose2d(128, 64, 2, 2), nn.GELU(), nn.Conv2d(64, 64, 3, padding=1), nn.GELU(),
+            nn.ConvTranspose2d(64, 32, 2, 2), nn.GELU(), nn.Conv2d(32, 2, 3, padding=1),
+        )
+
+    def forward(self, x):
+        t = self.embed(x)
+        b, c, h, w = t.shape
+        t = t.flatten(2).transpose(1, 2) + self.pos
+        for blk in self.blocks:
+            t = blk(t)
+        t = self.norm(t).transpose(1, 2).reshape(b, c, h, w)
+        out = self.neck(t)  # (b, 2, 8h, 8w): depth logits and mask logits
+        depth = 2.0 + 40.0 * torch.sigmoid(out[:, :1].float())
+        mask = torch.sigmoid(out[:, 1:].float())
+        return depth, mask
 
 
-models = {"tiny-moge2.pt": config("dinov2_vits14", 384, [2, 5, 8, 11], [32, 16, 16, 8, 8], [16, 64], False)}
-if device != "cpu":
-    models["moge2-vitl-random.pt"] = config(
-        "dinov2_vitl14", 1024, [5, 11, 17, 23], [1024, 256, 128, 64, 32], [1200, 3600], True
-    )
-for name, cfg in models.items():
-    path = work / name
-    if path.exists():
-        continue
+if smoke:  # tiny: 2 blocks of width 64 at 4 x 6 tokens
+    cfg = dict(dim=64, depth=2, heads=4, mlp=128, grid=(4, 6))
+else:  # ViT-L/14 at 45 x 80 = 3600 tokens (MoGe-2, resolution_level 9, 16:9)
+    cfg = dict(dim=1024, depth=24, heads=16, mlp=4096, grid=(45, 80))
+hw = (cfg["grid"][0] * 14, cfg["grid"][1] * 14)
+path = work / ("tiny-vit.pt" if smoke else "vitl-3600.pt")
+if not path.exists():
     t0 = time.perf_counter()
     torch.manual_seed(0)
-    net = MoGeV2(**cfg)
-    torch.save({"model_config": cfg, "model": net.state_dict()}, path)
+    net = DepthViT(**cfg).eval()
+    dtype = torch.float16 if device.startswith("cuda") else torch.float32
+    net = net.to(device=device, dtype=dtype)
     n = sum(p.numel() for p in net.parameters())
-    print(f"{name}: {n / 1e6:.1f} M parameters, built and saved in {time.perf_counter() - t0:.1f} s")
+    with torch.inference_mode():
+        traced = torch.jit.trace(net, torch.rand(1, 3, *hw, device=device, dtype=dtype), check_trace=False)
+    traced.save(str(path))
+    tokens = cfg["grid"][0] * cfg["grid"][1]
+    gflop = 2 * cfg["depth"] * (tokens * 12 * cfg["dim"] ** 2 + 2 * tokens**2 * cfg["dim"]) / 1e9
+    print(f"{path.name}: {n / 1e6:.1f} M parameters, {tokens} tokens, input {hw[0]}x{hw[1]}, "
+          f"~{gflop:.0f} GFLOP per image in the blocks, {dtype}; built in {time.perf_counter() - t0:.1f} s")
+path.with_suffix(".toml").write_text(f"input_size = [{hw[0]}, {hw[1]}]\nmean = [0.485, 0.456, 0.406]\n"
+                                     "std = [0.229, 0.224, 0.225]\n")
 
-if not (work / "world" / "world").exists():
+world = work / "world"
+if not (world / "world" / "truth").is_dir():
     from labelgen.synthetic import generate_world
 
-    info = generate_world(work / "world", scenes=2, samples=10, seed=0, inject=True)
-    print("demo world:", info.root, len(info.scenes), "scenes,", info.images, "images")
+    size = dict(width=160, height=96, scenes=1, samples=2) if smoke else dict(width=1600, height=900, scenes=2, samples=4)
+    t0 = time.perf_counter()
+    info = generate_world(world, seed=0, inject=True, **size)
+    print(f"demo world: {info.images} images of {size['width']}x{size['height']} in {time.perf_counter() - t0:.0f} s")
+json.dump({"model": str(path)}, open(work / "gpu_check.json", "w"))
 EOF
 ROOT="$WORK/world/world"
+if [ "$SMOKE" = 1 ]; then MODEL="$WORK/tiny-vit.pt"; SIDES="0,64"; else MODEL="$WORK/vitl-3600.pt"; SIDES="518,0"; fi
+BENCH=(bench/pipeline.py --root "$ROOT" --model "$MODEL" --device "$DEVICE" --batch-size "$BATCH")
 
-echo "== tiny MoGe-2 (plumbing on $DEVICE)"
-"$PY" bench/pipeline.py --root "$ROOT" --model "moge:$WORK/tiny-moge2.pt" --device "$DEVICE" --batch-size "$BATCH" --repeat 1
-if [ "$DEVICE" != "cpu" ]; then
-  echo "== MoGe-2 ViT-L (random weights), fp16, resolution_level 9 (3600 tokens)"
-  "$PY" bench/pipeline.py --root "$ROOT" --model "moge:$WORK/moge2-vitl-random.pt" --device "$DEVICE" --fp16 \
-    --batch-size "$BATCH" --repeat 2 --stages
-  echo "== MoGe-2 ViT-L (random weights), fp32"
-  "$PY" bench/pipeline.py --root "$ROOT" --model "moge:$WORK/moge2-vitl-random.pt" --device "$DEVICE" \
-    --batch-size "$BATCH" --repeat 1
+echo "== model-only vs full pipeline (ViT-L-sized network, labels at the first of $SIDES)"
+for side in ${SIDES//,/ }; do
+  run "$PY" "${BENCH[@]}" --repeat 2 --label-long-side "$side"
+done
+
+echo "== finish-pool scaling (full pipeline images/s, labels at 518 px long side)"
+for threads in 1 2 4 8; do
+  if [ "$SMOKE" = 1 ] && [ "$threads" -gt 2 ]; then break; fi
+  echo "-- LABELGEN_FINISH_THREADS=$threads"
+  LABELGEN_FINISH_THREADS=$threads run "$PY" "${BENCH[@]}" --repeat 1 --label-long-side "${SIDES%%,*}" | grep -E "^data|^\| (model only|pipeline)"
+done
+
+echo "== per-stage CPU (one core; the model row is the GPU network, timed in CPU time)"
+run "$PY" "${BENCH[@]}" --stages-only --one-core --stage-repeat 2 --label-long-side "$SIDES"
+
+if [ -n "${MOGE:-}" ] && [ "$SMOKE" = 0 ]; then
+  echo "== MoGe-2 checkpoint $MOGE (moge: backend), fp16"
+  run "$PY" bench/pipeline.py --root "$ROOT" --model "moge:$MOGE" --device "$DEVICE" --fp16 --batch-size "$BATCH" \
+    --repeat 2 --label-long-side 518
 fi
 echo "== done"

@@ -20,7 +20,8 @@ CPU time (``time.process_time``: every thread of the process, so a library's hel
 per image, the fastest of ``--stage-repeat`` passes per stage. ``--one-core`` also pins the
 libraries to one thread (OPENBLAS/OMP/NUMBA threads 1, ``cv2.setNumThreads(1)``, torch 1 thread,
 LABELGEN_FINISH_THREADS=1): CPU per image on one core. ``--label-long-side 0,518`` measures each
-stored size in the same run (one column each; 0 = full resolution). The table ends with the CPU per
+stored size in the same run (one column each; 0 = full resolution); ``--depth-codec`` picks
+``[output] depth_codec``. The table ends with the CPU per
 image without the model and its ratio to the JPEG decode of the same run, and the shard bytes per
 image (dense depth and LiDAR blobs separately).
 
@@ -84,7 +85,7 @@ LABELS = {
     "projection": "projection (z-buffer, see-through)",
     "encode_lidar": "encode LiDAR (resample + codec)",
     "lidar_resample": "of which re-projection to the label size",
-    "model": "model (CPU stand-in, + validation)",
+    "model": "model (predict_checked; CPU stand-ins)",
     "finish": "finish (label_image)",
     "alignment": "of which alignment (align.fit)",
     "aligned_image": "of which aligned image",
@@ -180,7 +181,8 @@ def all_inputs(adapter, scenes) -> list[DepthInput]:
 
 def model_only(model, inputs: list[DepthInput], repeat: int) -> tuple[int, float]:
     bs = model.batch_size
-    model.predict(inputs[:bs])  # warm-up (cuDNN autotune, lazy init)
+    for _ in range(3):  # warm-up (cuDNN autotune, lazy init, TorchScript's profiling runs)
+        model.predict(inputs[:bs])
     t0 = time.perf_counter()
     n = 0
     for _ in range(repeat):
@@ -400,6 +402,7 @@ def main() -> None:
         help="[output] label_long_side; comma-separated values are measured one after another (stage table)",
     )
     ap.add_argument("--one-core", action="store_true", help="one thread in every library (CPU per image on one core)")
+    ap.add_argument("--depth-codec", default="png16", help="[output] depth_codec of every measurement (default png16)")
     args = ap.parse_args()
     if args.root and not Path(args.root).is_dir():
         print(f"skipped: --root {args.root} does not exist")
@@ -420,6 +423,7 @@ def main() -> None:
     out = Path(tempfile.mkdtemp(prefix="bench-pipeline-out-"))
     cfg = Config()
     cfg.output.label_long_side = sides[0]
+    cfg.output.depth_codec = args.depth_codec
     req = BuildRequest(dataset="nuscenes", root=str(root), out=str(out), model=args.model, version=version, config=cfg)
     adapter = open_adapter(req)
     scenes = select_scenes(adapter, None, None)
@@ -450,6 +454,7 @@ def main() -> None:
         for n in sides:
             cfg_n = Config()
             cfg_n.output.label_long_side = n
+            cfg_n.output.depth_codec = args.depth_codec
             results[n] = stage_costs(adapter, scenes, model, cfg_n, out, args.stage_repeat)
         n_img = next(iter(results.values()))[1]
         inner = getattr(model, "inner", model).identity.get("backend")
@@ -459,8 +464,8 @@ def main() -> None:
             results,
             w,
             h,
-            f"stages: serial, {threads}, {n_img} images of {w}x{h}, model {inner}, CPU time, "
-            f"fastest of {args.stage_repeat} passes",
+            f"stages: serial, {threads}, {n_img} images of {w}x{h}, model {inner}, depth codec {args.depth_codec}, "
+            f"CPU time, fastest of {args.stage_repeat} passes",
         )
     sys.stdout.flush()
 

@@ -29,7 +29,8 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "pipeline": (
         "pipeline.py",
         [],
-        ["--scenes", "1", "--samples", "2", "--width", "160", "--height", "96", "--per-image-ms", "5", "--repeat", "1"],
+        ["--scenes", "1", "--samples", "2", "--width", "160", "--height", "96", "--per-image-ms", "5", "--repeat", "1"]
+        + ["--stages", "--stage-repeat", "1", "--one-core", "--label-long-side", "0,64"],
     ),
     "filter_quality": ("filter_quality.py", ["--workers", "2"], ["--quick"]),
     "reader": ("reader.py", ["--epochs", "5"], ["--scenes", "1", "--samples", "2", "--epochs", "1", "--workers", "0"]),

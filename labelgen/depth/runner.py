@@ -164,7 +164,8 @@ class BatchedDepthRunner(ABC):
 
     @staticmethod
     def _as_batch(arr: np.ndarray, n: int, what: str) -> np.ndarray:
-        arr = np.asarray(arr)
+        if not (hasattr(arr, "ndim") and hasattr(arr, "shape")):  # device tensors stay where they are
+            arr = np.asarray(arr)
         if arr.ndim == 4 and arr.shape[1] == 1:
             arr = arr[:, 0]
         elif arr.ndim != 3:
