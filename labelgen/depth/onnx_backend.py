@@ -5,6 +5,12 @@ Public: :class:`OnnxDepthModel`, :func:`default_providers`.
 The model's input shape decides the resize: a fixed (H, W) in the graph is used as is (a spec's
 ``input_size`` must agree), symbolic H/W use the spec's long-side / multiple-of rule. A fixed batch
 dimension is honoured (short batches are padded). float16 models get float16 input.
+
+Outputs come back as host (numpy) arrays: ``InferenceSession.run`` copies them off the GPU at the
+model's resolution (small: 294 x 518 per image for the default dynamic rule), and the shared cv2
+path of :class:`~labelgen.depth.runner.BatchedDepthRunner` resizes them to the image size on the
+host (the TorchScript backend does that on the device instead). Keeping them on the GPU would need
+onnxruntime's IO binding plus a GPU resize outside onnxruntime; not done.
 """
 
 from __future__ import annotations
