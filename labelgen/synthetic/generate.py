@@ -226,6 +226,10 @@ def _generate_scene(
             if m.any():
                 body_masks[c.channel] = m
 
+    def body_on(ci: int) -> EgoBody | None:
+        """The body, for a camera that sees it (the others need no body cast)."""
+        return body if cams[ci].channel in body_masks else None
+
     def visible(ci: int, lidar_depth: np.ndarray) -> np.ndarray:
         """The camera's LiDAR depth image without the pixels on the ego body (what labelgen keeps
         with self-masking on); the (a)-(e) and collapse injections are built and judged on it."""
@@ -346,7 +350,7 @@ def _generate_scene(
                     # the written image's model error is recomputed on the written keyframe sweep.
                     t_us = cam_us[k][ci]
                     T_rc = T_road_ego(t_us) @ cams[ci].T_ego_cam
-                    r = render_camera(world, cams[ci], T_rc, tsec(t_us), _seq(seed, s, 3, k, ci), body)
+                    r = render_camera(world, cams[ci], T_rc, tsec(t_us), _seq(seed, s, 3, k, ci), body_on(ci))
                     ok = info["balanced"] = bool(
                         failure_side("c", k, ci, r, view, r.object_id == obj)[1]["model_error"]["balanced"]
                     )
@@ -446,7 +450,7 @@ def _generate_scene(
         if (k, ci) not in renders:
             t_us = cam_us[k][ci]
             T_rc = T_road_ego(t_us) @ cams[ci].T_ego_cam
-            renders[(k, ci)] = render_camera(world, cams[ci], T_rc, tsec(t_us), _seq(seed, s, 3, k, ci), body)
+            renders[(k, ci)] = render_camera(world, cams[ci], T_rc, tsec(t_us), _seq(seed, s, 3, k, ci), body_on(ci))
         return renders[(k, ci)]
 
     judged_side: dict[tuple[int, str, str], tuple] = {}
