@@ -239,13 +239,14 @@ def real_images():
     from labelgen.pipeline import PendingImage, SceneSettings, _prepare
 
     settings = SceneSettings.from_config(load_config(None))
-    sets = [("nuscenes", REAL / "nuscenes", {"version": "v1.0-mini"}), ("kitti", REAL / "kitti_raw", {}),
-            ("ddad", REAL / "ddad", {})]  # fmt: skip
+    sets = [("nuscenes", REAL / "nuscenes", {"version": "v1.0-mini"}), ("kitti", REAL / "kitti_raw", {"stride": 1}),
+            ("ddad", REAL / "ddad", {"stride": 1})]  # fmt: skip
     for name, root, kw in sets:
         if not root.is_dir():
             print(f"(c) {name}: no real sample at {root}; skipped")
             continue
-        ad = open_adapter(name, str(root), version=kw.get("version"), split=None, options={})
+        opts = {k: v for k, v in kw.items() if k != "version"}  # every frame (no rate subsampling)
+        ad = open_adapter(name, str(root), version=kw.get("version"), split=None, options=opts)
         for scene in ad.scenes():
             for frame in ad.frames(scene.id):
                 points = np.asarray(frame.load_points(), dtype=np.float64)
@@ -284,6 +285,7 @@ def densified_model(lidar, seed: int) -> tuple[np.ndarray, np.ndarray]:
 def table_c(ms: dict) -> None:
     acc: dict[tuple[str, str, str], list] = defaultdict(list)
     n_img: dict[str, int] = defaultdict(int)
+    checks: dict[str, list[float]] = defaultdict(list)  # the default's fit checks on the real LiDAR
     for k, (ds, _path, lidar) in enumerate(real_images()):
         d_all, fitpx = densified_model(lidar, k)
         l = lidar.depth[fitpx].astype(np.float64)
@@ -295,6 +297,10 @@ def table_c(ms: dict) -> None:
         far = far_region(lin, lidar.width, 0.05, k)
         d_far = d.copy()
         d_far[far] = np.random.default_rng(k).uniform(150, 300, far.sum())
+        fitted = fit_metrics(d, l, align.fit(d, l), align.fit)
+        for key in ("scale_spread", "shift_rel", "structure_ratio"):
+            if fitted[key] is not None:
+                checks[key].append(fitted[key])
         for vname, dv in (("as is", d), ("5% far", d_far)):
             for name, fn in ms.items():
                 errs = []
@@ -319,6 +325,9 @@ def table_c(ms: dict) -> None:
         for vname in ("as is", "5% far"):
             cells = [f"{np.nanmean([x for x in acc[(ds, vname, m)] if x is not None]):.4f}" for m in names]
             print(f"{ds + ' ' + vname + f' ({n_img[ds]})':22s} | " + " | ".join(f"{c:>26s}" for c in cells))
+    for key, v in checks.items():
+        q = np.percentile(v, [0, 50, 100])
+        print(f"default fit on the real LiDAR ({len(v)} images): {key} min {q[0]:.4g} median {q[1]:.4g} max {q[2]:.4g}")
     print()
 
 

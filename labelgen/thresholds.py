@@ -167,6 +167,10 @@ THRESHOLDS: tuple[ThresholdKey, ...] = (
         "IQR of the aligned depth / IQR of the LiDAR depth over the fit pixels (unit-free)",
     ),
     ThresholdKey(
+        "far_share_max", "far_share", "max", "reject", "share 0..1", 0.0, 1.0,
+        "share of fit pixels whose aligned depth is >= 10 x the LiDAR depth (unit-free)",
+    ),
+    ThresholdKey(
         "exposure_max", "exposure", "max", "attribution", "share 0..1", 0.0, 1.0,
         "share of grey values <= 5 or >= 250; above the key: 'bad exposure' (never rejects)",
     ),
@@ -395,9 +399,9 @@ def thresholds_markdown() -> str:
     for t in THRESHOLDS:
         op = "<" if t.bound == "min" else ">"
         mode = (
-            " (default on with `scale_bounds = \"absolute\"`)"
+            ' (default on with `scale_bounds = "absolute"`)'
             if t.name in ABSOLUTE_KEYS
-            else " (default on with `scale_bounds = \"relative\"`)"
+            else ' (default on with `scale_bounds = "relative"`)'
             if t.name in RELATIVE_KEYS
             else ""
         )
@@ -408,7 +412,7 @@ def thresholds_markdown() -> str:
     modes = " or ".join(f'`"{m}"`' for m in SCALE_BOUNDS_MODES)
     lines.append(
         f"| `{SCALE_BOUNDS}` | setting | - | which alignment bounds default to their packaged values (the others "
-        f"default to off) | - | {modes}; default `\"{DEFAULT_SCALE_BOUNDS}\"` |"
+        f'default to off) | - | {modes}; default `"{DEFAULT_SCALE_BOUNDS}"` |'
     )
     packaged = _packaged()
     names = [DEFAULT_TABLE] + sorted(n for n in packaged if n != DEFAULT_TABLE)

@@ -12,7 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from labelgen.cli import cli
-from labelgen.config import load_config
+from labelgen.config import Config, load_config
 from labelgen.filters import calibrate as C
 from labelgen.filters.calibrate import (
     BOUNDS,
@@ -121,7 +121,7 @@ def test_load_metrics_reads_the_rule_inputs_of_every_row(build):
     assert set(RULE_INPUTS) <= set(table.column_names)
     bm = load_build_metrics(build)
     assert bm.rows == N_SCENES * N_ROWS  # error rows are left out
-    assert bm.dataset == "nuscenes" and bm.config["align"]["method"] == "roe"
+    assert bm.dataset == "nuscenes" and bm.config["align"]["method"] == Config().align.method
 
 
 def test_proposals_equal_the_requested_percentiles_and_only_for_the_metrics_named(build):
@@ -230,7 +230,7 @@ def test_cli_drop_changes_only_the_named_metric_warns_and_writes_a_loadable_conf
     t = thresholds_for(load_config(target).filter, "nuscenes")
     assert t["abs_rel_max"] == pytest.approx(0.95005)
     assert {k: v for k, v in t.items() if k != "abs_rel_max"} == {k: v for k, v in NUS.items() if k != "abs_rel_max"}
-    assert load_config(target).align.method == "roe"  # the build's own non-filter settings
+    assert load_config(target).align.method == Config().align.method  # the build's own non-filter settings
     assert [p.name for p in target.parent.iterdir()] == ["calibrated.toml"]  # no temporary left
 
 

@@ -146,6 +146,7 @@ GOOD = {
     "scale_spread": 0.002,
     "shift_rel": 0.01,
     "structure_ratio": 0.98,
+    "far_share": 0.0,
     "exposure": 0.02,
     "sharpness": 800.0,
     "scale": 1.0,
@@ -197,6 +198,12 @@ RULE_TABLE = [
         ["a", "collapse"],
     ),
     ("no model mask: overlap is null, low_overlap not applicable", {"overlap": None}, [], []),
+    (
+        "far-depth outliers the default alignment resisted: collapse, never c",
+        {"far_share": 0.05, "abs_rel": 0.6},
+        ["high_abs_rel", "far_depth_outliers"],
+        ["collapse"],
+    ),
     ("few points -> e", {"lidar_points": 100}, ["few_lidar_points"], ["e"]),
     ("low spread -> e", {"uv_spread": 20.0}, ["low_uv_spread"], ["e"]),
     (
@@ -315,6 +322,7 @@ def test_rule_table_ids_metrics_and_keys():
         "ill_conditioned_fit",
         "shift_rel_out_of_bounds",
         "alignment_collapse",
+        "far_depth_outliers",
     )
     assert RULE_INPUTS == (*METRIC_NAMES, "scale", "shift", "degenerate")
     for r in RULES_TABLE + SIGNALS_TABLE:
@@ -344,6 +352,7 @@ def _firing_row(rule) -> dict:
         "ill_conditioned_fit": {"scale_spread": 0.9},
         "shift_rel_out_of_bounds": {"shift_rel": 3.0},
         "alignment_collapse": {"structure_ratio": 0.01},
+        "far_depth_outliers": {"far_share": 0.05},
     }[rule.id]
     return {**GOOD, **change}
 
@@ -383,6 +392,7 @@ def test_not_applicable_marks_missing_metrics_and_degenerate_bounds():
         "ill_conditioned_fit",
         "shift_rel_out_of_bounds",
         "alignment_collapse",
+        "far_depth_outliers",
     ]
     assert v.not_applicable_list(3) == ["low_overlap", "low_uv_spread", "degenerate_alignment"]
     assert not (v.fired & v.not_applicable).any()  # a rule that does not apply never fires

@@ -254,7 +254,14 @@ def test_the_default_alignment_resists_the_far_depth_outliers(seed):
     assert not res.degenerate and res.scale == pytest.approx(1.3, rel=0.02) and res.shift == pytest.approx(1.0, abs=0.1)
     a = res.scale * d[~out] + res.shift
     assert float(np.mean(np.abs(a - l_true[~out]) / l_true[~out])) < ROBUST_ABS_REL_BOUND
-    assert M.fit_metrics(d, l, res, align.fit)["structure_ratio"] > 0.8
+    fitted = M.fit_metrics(d, l, res, align.fit)
+    assert fitted["structure_ratio"] > 0.8
+    # the label still holds the outliers: far_depth_outliers rejects it, blamed on collapse, not (c)
+    assert fitted["far_share"] == pytest.approx(out.mean(), abs=0.005)
+    a_all = res.scale * d + res.shift
+    abs_rel = float(np.mean(np.abs(a_all - l) / l))
+    v = verdict_row({"abs_rel": abs_rel, "lidar_points": l.size, **fitted}, NUS)
+    assert "far_depth_outliers" in v["reasons"] and v["patterns"] == ["collapse"]
     # the certified truncated optimum at the same tau is the same line
     cert = align.roe(d, l, trunc=align.ROBUST_TAU)
     assert res.scale == pytest.approx(cert.scale, rel=1e-9) and res.shift == pytest.approx(cert.shift, abs=1e-9)
@@ -374,7 +381,7 @@ def test_calibrate_proposes_nothing_for_a_missing_or_constant_metric():
 # an older build's metrics: upgraded from the stored labels, no model
 
 MODEL = "python:counting_model:make"
-NEW = ("scale_spread", "shift_rel", "structure_ratio", "abs_rel_holdout", "delta1_holdout", "mask_source")
+NEW = ("scale_spread", "shift_rel", "structure_ratio", "far_share", "abs_rel_holdout", "delta1_holdout", "mask_source")
 
 
 def _to_old_metrics(out: Path) -> None:

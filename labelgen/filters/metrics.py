@@ -1,7 +1,8 @@
 """Per-image label-quality metrics, computed on the LiDAR pixels after projection and z-buffering.
 
 Public: :data:`REFERENCE_WIDTH`, :data:`EXPOSURE_LOW`, :data:`EXPOSURE_HIGH`, :data:`METRIC_NAMES`,
-:data:`SPLITS`, :data:`SPLIT_SEED`, :data:`SPREAD_DEGENERATE`, :data:`FIT_METRICS`, :func:`overlap`,
+:data:`SPLITS`, :data:`SPLIT_SEED`, :data:`SPREAD_DEGENERATE`, :data:`FIT_METRICS`, :data:`FAR_FACTOR`,
+:func:`overlap`,
 :func:`depth_errors`, :func:`uv_spread`, :func:`exposure`, :func:`sharpness`, :func:`grey`,
 :func:`split_halves`, :func:`fit_metrics`, :func:`stored_fit_metrics`, :func:`fit_pixels`,
 :func:`compute_metrics`.
@@ -37,6 +38,10 @@ units), because they compare the fit with itself or with LiDAR, never with a fix
 * ``structure_ratio`` -- ``IQR(s d + t) / IQR(l)`` (numpy linear percentiles 25, 75): about 1 for
   a fit that follows the LiDAR, far below 1 when the fit collapsed to a flat plane; ``None`` when
   ``IQR(l) = 0``.
+* ``far_share`` -- share of the fit pixels whose aligned depth ``s d + t`` is at least ``FAR_FACTOR``
+  (10) times the LiDAR depth: far-depth model outliers (a region the model puts at 100+ m where the
+  LiDAR sees a few metres). Plain ROE collapses on them; an alignment that resists them still leaves
+  them in the label.
 * ``abs_rel_holdout``, ``delta1_holdout`` -- honest accuracy: each half's fit scored on the other
   half (``abs_rel`` / ``delta1`` over its pixels with ``s d + t > 0``), mean over the halves whose fit
   is not degenerate. The in-sample ``abs_rel`` / ``delta1`` score the fit on the pixels it was fit
@@ -78,6 +83,7 @@ __all__ = [
     "SPLIT_SEED",
     "SPREAD_DEGENERATE",
     "FIT_METRICS",
+    "FAR_FACTOR",
     "split_halves",
     "fit_metrics",
     "stored_fit_metrics",
@@ -92,7 +98,9 @@ SPLITS = 8
 SPLIT_SEED = 0
 SPREAD_DEGENERATE = 1.0
 # The metrics fit_metrics computes (None where undefined).
-FIT_METRICS = ("scale_spread", "shift_rel", "structure_ratio", "abs_rel_holdout", "delta1_holdout")
+FIT_METRICS = ("scale_spread", "shift_rel", "structure_ratio", "far_share", "abs_rel_holdout", "delta1_holdout")
+# far_share counts the fit pixels whose aligned depth is at least this many times the LiDAR's.
+FAR_FACTOR = 10.0
 _MIN_FIT_PIXELS = 4
 
 FitFn = Callable[[np.ndarray, np.ndarray], Any]
@@ -223,10 +231,12 @@ def fit_metrics(
         return out
     s, t = float(alignment.scale), float(alignment.shift)
     out["shift_rel"] = t / float(np.median(lid))
+    a_fit = s * d + t
     q_l = np.percentile(lid, [25.0, 75.0])
     if q_l[1] > q_l[0]:
-        q_a = np.percentile(s * d + t, [25.0, 75.0])
+        q_a = np.percentile(a_fit, [25.0, 75.0])
         out["structure_ratio"] = float((q_a[1] - q_a[0]) / (q_l[1] - q_l[0]))
+    out["far_share"] = float(np.count_nonzero(a_fit >= FAR_FACTOR * lid)) / n
     scales, abs_rels, delta1s, degenerate = [], [], [], False
     for half in split_halves(n, splits):
         rest = np.ones(n, bool)

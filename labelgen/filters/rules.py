@@ -20,7 +20,7 @@ fired. Rule ids are stable (they are stored in the shards' ``reasons``).
 
 Pattern mapping (the image-quality signals of :data:`SIGNALS_TABLE` only attribute, they never
 reject): ``bad_exposure = exposure > exposure_max``, ``blurred = sharpness < sharpness_min``, and
-``bad_depth = (high_abs_rel or low_delta1) and not alignment_collapse``:
+``bad_depth = (high_abs_rel or low_delta1) and not (alignment_collapse or far_depth_outliers)``:
 
 * (a) semantic misinterpretation: ``low_overlap and not bad_exposure``
 * (b) photometric instability: ``bad_exposure and (low_overlap or bad_depth)``
@@ -29,9 +29,11 @@ reject): ``bad_exposure = exposure > exposure_max``, ``blurred = sharpness < sha
 * (e) alignment ill-conditioning: any of ``few_lidar_points``, ``low_uv_spread``,
   ``scale_out_of_bounds``, ``shift_out_of_bounds``, ``degenerate_alignment``, ``ill_conditioned_fit``,
   ``shift_rel_out_of_bounds``
-* ``collapse`` (labelgen's, not DVGT's): ``alignment_collapse``. A collapsed fit (the aligned depth
-  much flatter than the LiDAR: model-depth outliers pulled the fit) makes the depth rules fire too,
-  but then they measure the alignment, not the model, so such an image is never (b)-(d).
+* ``collapse`` (labelgen's, not DVGT's): ``alignment_collapse`` or ``far_depth_outliers``:
+  far-depth model outliers (a region the model puts at 10x the LiDAR's depth or more). They collapse
+  plain ROE (the aligned depth much flatter than the LiDAR); the default alignment resists them, but
+  the label still holds them. Either way the depth rules fire too and then measure the outliers, not
+  the model's reading of the scene, so such an image is never (b)-(d).
 
 Which alignment bounds are in force is the ``[filter] scale_bounds`` setting
 (:mod:`labelgen.thresholds`): ``relative`` (default) keeps the unit-free checks
@@ -148,7 +150,7 @@ class Rule:
 
 
 # Bumped when a rule's logic changes, so verdicts judged by older rules are re-judged on resume.
-# 2: ill_conditioned_fit, shift_rel_out_of_bounds, alignment_collapse; the collapse pattern.
+# 2: ill_conditioned_fit, shift_rel_out_of_bounds, alignment_collapse, far_depth_outliers; the collapse pattern.
 RULES_VERSION = 2
 
 RULES_TABLE: tuple[Rule, ...] = (
@@ -177,6 +179,9 @@ RULES_TABLE: tuple[Rule, ...] = (
     Rule("alignment_collapse", "structure_ratio", "min", ("structure_ratio_min",), ("collapse",),
          "the fit lost the LiDAR's structure (aligned depth far flatter than the LiDAR)",
          judged_when_degenerate=False),
+    Rule("far_depth_outliers", "far_share", "max", ("far_share_max",), ("collapse",),
+         "the label puts a region at 10x or more the LiDAR's depth (far-depth model outliers)",
+         judged_when_degenerate=False),
 )  # fmt: skip
 # Attribution signals: evaluated like rules, they never reject; they pick the pattern.
 SIGNALS_TABLE: tuple[Rule, ...] = (
@@ -191,7 +196,7 @@ PATTERN_NAMES: dict[str, str] = {
     "c": "structural ambiguity",
     "d": "motion artifacts",
     "e": "alignment ill-conditioning",
-    "collapse": "alignment collapse",
+    "collapse": "far-depth outliers / alignment collapse",
 }
 # Which patterns each rule can lead to (for documentation and reports; `evaluate` is the truth).
 RULE_PATTERNS: dict[str, tuple[str, ...]] = {r.id: r.patterns for r in RULES_TABLE}
@@ -275,8 +280,9 @@ def evaluate(metrics: Mapping[str, Any], thresholds: Mapping[str, float]) -> Ver
             na[:, j] |= deg
     f = {r.id: fired[:, j] for j, r in enumerate(RULES_TABLE)}
     bad_exposure, blurred = (s.fires(cols[s.metric], thresholds) for s in SIGNALS_TABLE)
-    collapse = f["alignment_collapse"]
-    # A collapsed fit makes the depth metrics measure the alignment, not the model: not (b)-(d).
+    collapse = f["alignment_collapse"] | f["far_depth_outliers"]
+    # Far-depth outliers (a collapsed fit, or a resisted one whose label holds them) make the depth
+    # metrics measure them, not the model's reading of the scene: not (b)-(d).
     bad_depth = (f["high_abs_rel"] | f["low_delta1"]) & ~collapse
     alignment = np.zeros(n, bool)
     for r in RULES_TABLE:
@@ -335,7 +341,7 @@ _FIT_DERIVED = (
     "structure_ratio",
 )
 # Metrics added with METRICS_VERSION 2 (null in builds from before it until `labelgen upgrade`).
-_NEW_METRICS = ("scale_spread", "shift_rel", "structure_ratio", "abs_rel_holdout", "delta1_holdout")
+_NEW_METRICS = ("scale_spread", "shift_rel", "structure_ratio", "far_share", "abs_rel_holdout", "delta1_holdout")
 
 
 def rules_markdown() -> str:

@@ -152,6 +152,7 @@ class Metrics:
     scale_spread: float | None = None
     shift_rel: float | None = None
     structure_ratio: float | None = None
+    far_share: float | None = None
     exposure: float | None = None
     sharpness: float | None = None
 

@@ -49,7 +49,7 @@ __all__ = [
 SCHEMA_VERSION = 2
 # Versions whose folders labelgen can still read after `labelgen upgrade` (1: verdicts inside shards).
 READABLE_SCHEMA_VERSIONS = (2,)
-# 2: scale_spread, shift_rel, structure_ratio, abs_rel_holdout, delta1_holdout (and the mask_source column).
+# 2: scale_spread, shift_rel, structure_ratio, far_share, abs_rel_holdout, delta1_holdout (and mask_source).
 METRICS_VERSION = 2
 CODEC = "png16-depth256"
 
@@ -117,6 +117,7 @@ LABEL_COLUMNS: tuple[Column, ...] = (
     Column("scale_spread", _F64, "metric", "1", "std / median of the fit's scale over random halves"),
     Column("shift_rel", _F64, "metric", "1", "shift / median LiDAR depth of the fit pixels"),
     Column("structure_ratio", _F64, "metric", "1", "IQR of the aligned depth / IQR of the LiDAR depth"),
+    Column("far_share", _F64, "metric", "0..1", "share of fit pixels whose aligned depth is >= 10 x the LiDAR's"),
     Column("exposure", _F64, "metric", "0..1", "share of clipped grey pixels"),
     Column("sharpness", _F64, "metric", "grey level^2", "variance of the Laplacian at 512 px width"),
     # error
