@@ -65,9 +65,10 @@ _RELEASED: Any = object()
 def _finish_threads() -> int:
     """Threads that align, filter and encode in parallel (LABELGEN_FINISH_THREADS overrides).
 
-    At 1600x900 finishing costs ~50-110 ms of CPU per image (PNG-16 encoding dominates; cv2
-    releases the GIL), so one thread caps a worker near 10 images/s; a GPU running MoGe-2 needs
-    several. Default: CPUs - 1 (the model and prepare threads need some), between 1 and 4."""
+    At 1600x900 finishing costs ~50 ms of CPU per image with labels stored at 518 px and ~70-100 ms
+    at full resolution (the metrics' split fits, the alignment and, at full size, the PNG-16 of the
+    depth dominate; docs/scaling.md section 1; cv2 and the numba kernels release the GIL), so one
+    thread caps a worker near 10-20 images/s; a GPU running MoGe-2 needs several. Default: CPUs - 1 (the model and prepare threads need some), between 1 and 4."""
     env = os.environ.get("LABELGEN_FINISH_THREADS")
     if env:
         try:
