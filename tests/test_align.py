@@ -426,3 +426,41 @@ def test_truncated_roe_ignores_see_through_outliers_that_bias_plain_roe() -> Non
     # certified: within 1e-6 (relative) of the global optimum of the truncated objective
     assert 0.0 <= tr.gap <= 1e-6 * tr.residual + 1e-9 * 0.1
     assert plain.gap == 0.0 and least_squares(d, l).gap is None
+
+
+def test_fit_dispatches_to_the_method_of_align_config() -> None:
+    from labelgen.align import METHODS, fit, least_squares, roe_robust, scale_only
+
+    rng = np.random.default_rng(3)
+    l = rng.uniform(2, 40, 500)
+    d = (l - 1) / 1.4 * (1 + rng.normal(0, 0.02, l.size))
+    assert METHODS[0] == "roe_robust"
+    assert fit(d, l) == roe_robust(d, l)
+    assert fit(d, l, "roe", trunc=0.3) == roe(d, l, trunc=0.3)
+    assert fit(d, l, "roe") == roe(d, l)
+    assert fit(d, l, "scale_only") == scale_only(d, l) and fit(d, l, "least_squares") == least_squares(d, l)
+    with pytest.raises(ValueError, match="unknown method"):
+        fit(d, l, "ransac")
+
+
+@pytest.mark.parametrize("share", [0.0, 0.05, 0.2])
+def test_roe_robust_reaches_the_certified_truncated_optimum_and_never_exceeds_plain_roe(share: float) -> None:
+    from labelgen.align import ROBUST_TAU, roe_objective, roe_robust
+
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        n = 3000
+        l = np.exp(rng.uniform(np.log(3), np.log(60), n))
+        d = (l - 1.0) / 1.3 * (1 + rng.normal(0, 0.03, n))
+        k = int(share * n)
+        d[:k] = rng.uniform(100, 300, k)  # far-depth model outliers (leverage points)
+        l[:k] = rng.uniform(5, 9, k)
+        rob = roe_robust(d, l)
+        cert = roe(d, l, trunc=ROBUST_TAU)
+        plain = roe(d, l)
+        t_rob = roe_objective(rob.scale, rob.shift, d, l, trunc=ROBUST_TAU)
+        t_cert = roe_objective(cert.scale, cert.shift, d, l, trunc=ROBUST_TAU)
+        t_plain = roe_objective(plain.scale, plain.shift, d, l, trunc=ROBUST_TAU)
+        assert t_rob <= t_plain * (1 + 1e-12)
+        assert t_rob <= t_cert * (1 + 1e-6) + cert.gap * n  # within the certificate of the optimum
+        assert rob.residual == pytest.approx(t_rob / n)
