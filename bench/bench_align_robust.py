@@ -19,7 +19,7 @@ several ``tau``, on three kinds of data:
     images the depth rules would no longer reject (in-sample ``abs_rel <= abs_rel_max`` and
     ``delta1 >= delta1_min``, nuScenes thresholds): a fit that chases the largest consistent subset
     can make a structurally wrong label look good.
-(c) **real samples** (nuScenes, KITTI, DDAD under ``LABELGEN_REAL_SAMPLES`` or ``../shared/data/real``;
+(c) **real samples** (nuScenes, KITTI, DDAD under ``LABELGEN_REAL_SAMPLES``;
     skipped when absent): the real projected LiDAR pixels of every camera. Model depth: the LiDAR
     itself densified from a seeded third of its pixels (nearest neighbour: real depth edges, real
     see-through and mixed pixels), times a smooth 3 % error field, under an affine ``(d - 1.3) / 1.7``;
@@ -49,9 +49,7 @@ import numpy as np
 from labelgen import align
 from labelgen.filters.metrics import fit_metrics, fit_pixels, split_halves
 
-REAL = Path(
-    os.environ.get("LABELGEN_REAL_SAMPLES", Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real")
-)
+REAL = Path(os.environ.get("LABELGEN_REAL_SAMPLES", ""))
 COLLAPSE = 0.2  # structure_ratio below this: the fit lost the LiDAR's structure
 
 
