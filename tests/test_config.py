@@ -10,7 +10,7 @@ from labelgen.config import Config, ConfigError, dump_toml, label_hash, load_con
 def test_defaults_load_without_a_file():
     cfg = load_config(None)
     assert cfg.projection.min_depth_m == 1.0
-    assert cfg.align.method == "roe"
+    assert cfg.align.method == "roe_robust"  # the default resists far-depth outliers; "roe" is selectable
 
 
 def test_user_file_overrides_only_given_keys(tmp_path):
