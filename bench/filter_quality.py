@@ -25,24 +25,14 @@ The two failure classes beyond (a)-(e) (``labelgen.synthetic``):
   (picked up automatically); without it the row lists the rules that fire on those images and
   recall is ``n/a``.
 * ``ego body`` (the vehicle's body in ``CAM_BACK``): the share of the stored LiDAR pixels of those
-  images that lie inside the true body region, and the share of the true body region that their
-  dense labels cover, as stored and after applying the self masks of :mod:`labelgen.selfmask` to
-  the stored sparse LiDAR and dense labels (``data``: derived from the scene's images;
-  ``geometry``: the known body model); both must drop to 0. Then the build is re-run in-process
-  with the data masks applied where the pipeline will apply them (the LiDAR pixels after
-  projection, the dense label before encoding), by wrapping ``pipeline.project_lidar`` and
-  ``pipeline.label_image``, and the table is printed again ("with self-masking"): there the ego-body
-  images count as clean. This emulation stands in until the pipeline applies the masks itself
-  (``--selfmask-rerun geometry,data`` picks the masks, ``''`` skips it; default ``geometry``, what
-  ``[selfmask] mode = "auto"`` gives the synthetic world).
-
-Then the calibrate recipe (``--recipe``, default the README's ``--drop abs_rel=5%``): it runs
-``labelgen calibrate OUT <recipe> --out OUT/../calibrated.toml``, re-judges every image with
-:func:`labelgen.filters.rules.evaluate` on the build's stored metrics and the calibrated thresholds,
-and prints recall per pattern and false rejections before / after. The recipe must not lose recall.
-A sweep (``--sweep``) measures single drops the same way (through
-:func:`labelgen.filters.calibrate.propose_thresholds`, what ``labelgen calibrate`` runs), to show
-where a drop starts to lose recall and whether calibrate warned.
+  images that lie inside the true body region, the share of the true body region that their dense
+  labels cover, and how the images that show the body and have no other failure fare (accepted,
+  their labels' AbsRel against the truth), for the default build (``[selfmask] mode = "auto"``: the
+  synthetic world's known body) and for builds of the same world with other modes
+  (``--selfmask-builds``, default ``off,data``: no masks, which shows the failure, and masks derived
+  from the images, as on DDAD); with masks on, both shares must be 0. The per-class table of each
+  extra build follows (the ego-body images count as clean where masks are on), and the data masks'
+  IoU with the true body, false positives on the other cameras and cost.
 
 Targets: recall >= 0.95 every pattern, attribution >= 0.9, false rejection <= 5 %, accepted-label
 AbsRel <= 0.03; recipe: recall after >= recall before for every pattern; ego body: no stored LiDAR
@@ -60,6 +50,8 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import json
 import shlex
 import shutil
@@ -278,101 +270,96 @@ def scene_self_masks(world: Path) -> tuple[dict[str, Any], dict[str, Any], dict[
     return data, geometry, stats
 
 
-def selfmasked_build(req: BuildRequest, masks: dict[str, Any]) -> list[dict[str, Any]]:
-    """The build re-run in-process with ``masks`` (by image path) applied where the pipeline will apply
-    them: LiDAR pixels dropped after projection, the model's depth and mask cleared inside before
-    alignment (so the dense label is 0 there). Returns the label rows with their verdicts."""
-    import dataclasses
+def build_with_selfmask(req: BuildRequest, mode: str, out: Path, reuse: bool) -> float:
+    """The same build with ``[selfmask] mode = mode`` into ``out``; returns its wall time."""
+    cfg = copy.deepcopy(req.config)
+    cfg.selfmask.mode = mode
+    sub = dataclasses.replace(req, out=str(out), config=cfg, overwrite=not (reuse and (out / "manifest.json").exists()))
+    t0 = time.perf_counter()
+    run_build(sub, show_progress=False)
+    return time.perf_counter() - t0
 
-    import labelgen.pipeline as pl
-    from labelgen.depth.base import DepthOutput
-    from labelgen.scene_task import judge_columns, open_adapter, open_model
-    from labelgen.selfmask import apply_to_dense, apply_to_sparse
 
-    if not (hasattr(pl, "project_lidar") and hasattr(pl, "label_image")):
-        raise SystemExit("labelgen.pipeline has no project_lidar / label_image to wrap; update the emulation")
-    project, label = pl.project_lidar, pl.label_image
+def _body_rows(out: Path, truth: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+    cols = ["image_path", "depth", "lidar_depth", "accepted", "reasons", "patterns", "error"]
+    return [r for r in read_build(out, columns=cols).to_pylist() if r["image_path"] in truth]
 
-    def masked_project(points, camera, params):
-        return apply_to_sparse(project(points, camera, params), masks.get(camera.image_path))
 
-    def masked_label(pending, output, cfg):
-        m = masks.get(pending.camera.image_path)
-        if m is not None and not m.empty and isinstance(output, DepthOutput):
-            output = dataclasses.replace(output, depth=apply_to_dense(output.depth, m), mask=output.mask & ~m.mask)
-        return label(pending, output, cfg)
-
-    adapter, model = open_adapter(req), open_model(req)
-    thresholds = thresholds_for(req.config.filter, "nuscenes")
-    pl.project_lidar, pl.label_image = masked_project, masked_label
-    try:
-        rows = [
-            rec.label_row() for sc in adapter.scenes() for rec in pl.iter_scene_rows(adapter, sc, model, req.config)
-        ]
-    finally:
-        pl.project_lidar, pl.label_image = project, label
-    cols = {k: [r[k] for r in rows] for k in rows[0]}
-    for r, v in zip(rows, judge_columns(cols, thresholds), strict=True):
-        r.update(accepted=v["accepted"], reasons=v["reasons"], patterns=v["patterns"])
-    return rows
+def _body_line(label: str, world: Path, rows: list[dict], truth: dict, injected: dict[str, str]) -> None:
+    """One row of the ego-body table: LiDAR and labels inside the true body, and how the images that
+    show the body and have no other failure fared (accepted, and their labels' AbsRel vs the truth)."""
+    lid, n_px, cover = _inside(rows, truth, None)
+    only = [r for r in rows if injected.get(r["image_path"]) == EGO_BODY and r["error"] is None]
+    acc = [r for r in only if r["accepted"]]
+    errs = [label_abs_rel(world, r)[0] for r in acc]
+    err = f"{np.nanmean(errs):.4f}" if errs else "-"
+    rules = Counter(x for r in only if not r["accepted"] for x in r["reasons"]).most_common(2)
+    print(
+        f"{label:24s} {lid:9.4f} {n_px:8d} {cover:9.4f}   {len(acc):3d}/{len(only):<3d} {err:>8s}  "
+        + (", ".join(f"{k} {v}" for k, v in rules) or "-")
+    )
 
 
 def report_ego_body(
     world: Path,
+    base: Path,
     out: Path,
     inj_records: list[dict],
-    rerun: list[str],
+    modes: list[str],
     head: str,
     injected: dict[str, str],
     req: BuildRequest,
+    reuse: bool,
 ) -> bool:
-    """The ego-body section: LiDAR pixels and labels inside the true body, stored and masked, the masks'
-    quality and cost, and for each source in ``rerun`` the table with self-masking emulated. Returns
-    whether the masked shares are 0 (and whether those tables meet the targets)."""
+    """The ego-body section: LiDAR pixels and labels inside the true body region in this build (its
+    ``[selfmask]`` config) and in builds with ``modes`` (e.g. ``off``, ``data``), the per-class table of
+    each of those builds (the ego-body images count as clean where masks are on), the data masks'
+    quality and cost. Returns whether every masked build left no LiDAR pixel and no label on the body
+    and met the targets."""
     truth = _body_truth(world, inj_records)
-    cols = ["image_path", "depth", "lidar_depth", "accepted", "reasons", "patterns", "error"]
-    rows = [r for r in read_build(out, columns=cols).to_pylist() if r["image_path"] in truth]
-    rej = [r for r in rows if not r["accepted"] and r["error"] is None]
-    clean = [r for r in rows if injected.get(r["image_path"]) == EGO_BODY and r["error"] is None]
-    clean_rej = [r for r in clean if not r["accepted"]]
+    rows = _body_rows(out, truth)
+    n_only = sum(injected.get(r["image_path"]) == EGO_BODY for r in rows)
     print()
-    print(
-        f"ego body: {len(rows)} images show it (CAM_BACK), {len(clean)} with no other failure; rejected {len(rej)} "
-        f"of all, {len(clean_rej)} of those ({', '.join(f'{k} {v}' for k, v in Counter(x for r in clean_rej for x in r['reasons']).most_common(3)) or '-'})"
-    )
-    data, geometry, st = scene_self_masks(world)
-    print(f"{'':22s} {'LiDAR px on body':>17s} {'(pixels)':>9s} {'label covers body':>18s}")
-    print("-" * 70)
-    ok = True
-    for name, masks in (("stored", None), ("masked (data)", data), ("masked (geometry)", geometry)):
-        lid, n_px, cover = _inside(rows, truth, masks)
-        print(f"{name:22s} {lid:17.4f} {n_px:9d} {cover:18.4f}")
-        if masks is not None:
-            ok &= n_px == 0 and cover == 0.0
-    print("-" * 70)
+    print(f"ego body: {len(rows)} images show it (CAM_BACK), {n_only} with no other failure")
+    data, _geometry, st = scene_self_masks(world)
     iou = st["iou"]
-    print(
-        f"data masks: IoU with the true body {np.mean(iou):.3f} (min {np.min(iou):.3f}, {len(iou)} scene cameras)"
-        f"; share of the image masked on cameras without a body {st['other_share']:.4f}; "
-        f"cost {st['ms_per_scene']:.0f} ms per scene, {st['ms_per_image']:.1f} ms per image"
-        if iou
-        else "data masks: no body camera"
-    )
+    if iou:
+        print(
+            f"data masks: IoU with the true body {np.mean(iou):.3f} (min {np.min(iou):.3f}, {len(iou)} scene cameras); "
+            f"share of the image masked on cameras without a body {st['other_share']:.4f}; cost "
+            f"{st['ms_per_scene']:.0f} ms per scene, {st['ms_per_image']:.1f} ms per image (wall)"
+        )
     for line in st["refused"]:
         print(f"  no data mask for {line}")
-    print(f"ego body masked (no LiDAR pixel, no label inside the true body): {'PASS' if ok else 'FAIL'}")
-    for source in rerun:
-        t0 = time.perf_counter()
-        rows2 = selfmasked_build(req, {"data": data, "geometry": geometry}[source])
-        by_path2 = {r["image_path"]: r for r in rows2}
+    print()
+    print(f"{'[selfmask] mode':24s} {'LiDAR px on body':>18s} {'label':>9s}   {'body-only images':>16s}")
+    print(f"{'':24s} {'share':>9s} {'pixels':>8s} {'covers':>9s}   {'accepted':>7s} {'AbsRel':>8s}  rejected by")
+    print("-" * 96)
+    mode_here = getattr(getattr(req.config, "selfmask", None), "mode", "off")
+    _body_line(f"{mode_here} (this build)", world, rows, truth, injected)
+    ok = True
+    if mode_here != "off":
+        ok &= _inside(rows, truth, None)[1] == 0 and _inside(rows, truth, None)[2] == 0.0
+    tables = []
+    for mode in modes:
+        sub = base / f"labels-selfmask-{mode}"
+        wall = build_with_selfmask(req, mode, sub, reuse)
+        sub_rows = _body_rows(sub, truth)
+        _body_line(f"{mode} ({wall:.0f} s)", world, sub_rows, truth, injected)
+        if mode != "off":
+            lid, n_px, cover = _inside(sub_rows, truth, None)
+            ok &= n_px == 0 and cover == 0.0
+        cols = ["image_path", "accepted", "reasons", "patterns", "error"]
+        tables.append((mode, {r["image_path"]: r for r in read_build(sub, columns=cols).to_pylist()}))
+    print("-" * 96)
+    print(f"ego body masked (no LiDAR pixel, no label on the true body where masks are on): {'PASS' if ok else 'FAIL'}")
+    for mode, by_path in tables:
         print()
-        print(
-            f"with self-masking ({source} masks applied in-process where the pipeline will apply them; "
-            f"{time.perf_counter() - t0:.0f} s); ego-body images count as clean:"
-        )
-        ok &= print_table(score(by_path2, injected, clean_patterns=(EGO_BODY,)), head)
-        lid, n_px, cover = _inside([r for r in rows2 if r["image_path"] in truth], truth, None)
-        print(f"stored by that run: LiDAR px on body {lid:.4f} ({n_px} pixels), label covers body {cover:.4f}")
+        clean = () if mode == "off" else (EGO_BODY,)
+        print(f"[selfmask] mode = {mode!r}" + ("; ego-body images count as clean:" if clean else ":"))
+        good = print_table(score(by_path, injected, clean_patterns=clean), head)
+        if mode != "off":
+            ok &= good
     return ok
 
 
@@ -423,10 +410,10 @@ def main() -> int:
     ap.add_argument("--collapse-share", type=float, default=0.05, help="share of images with far-depth outliers")
     ap.add_argument("--no-ego-body", action="store_true", help="a world without the ego body in CAM_BACK")
     ap.add_argument(
-        "--selfmask-rerun",
-        default="geometry",
-        help="comma-separated self-mask sources (geometry, data) to re-run the build with in-process ('' for none; "
-        "default geometry, what [selfmask] mode = auto gives the synthetic world)",
+        "--selfmask-builds",
+        default="off,data",
+        help="comma-separated [selfmask] modes to build the world again with, next to the default build "
+        "(auto: the known body of the synthetic world); '' for none",
     )
     args = ap.parse_args()
     if args.quick:
@@ -520,10 +507,12 @@ def main() -> int:
 
     # --- the ego body: stored LiDAR and labels inside the true body region, then masked --------------
     if any(r.get("ego_body") for r in inj_records):
-        rerun = [x.strip() for x in args.selfmask_rerun.split(",") if x.strip()]
-        if set(rerun) - {"data", "geometry"}:
-            raise SystemExit(f"--selfmask-rerun takes data and/or geometry, not {args.selfmask_rerun!r}")
-        ok &= report_ego_body(world, out, inj_records, rerun, head, injected, req)
+        modes = [x.strip() for x in args.selfmask_builds.split(",") if x.strip()]
+        from labelgen.selfmask import MODES
+
+        if set(modes) - set(MODES):
+            raise SystemExit(f"--selfmask-builds takes modes of {MODES}, not {args.selfmask_builds!r}")
+        ok &= report_ego_body(world, base, out, inj_records, modes, head, injected, req, reuse)
 
     # --- the calibrate recipe ---------------------------------------------------------------------
     judged, cal, cal_out, cal_err = run_recipe(out, base, args.recipe, rows)

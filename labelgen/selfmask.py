@@ -2,7 +2,7 @@
 
 Public: :class:`SelfMask`, :class:`SelfMaskParams`, :data:`SOURCES`, :data:`MODES`,
 :func:`compute_scene_masks`, :func:`masks_from_images`, :func:`sample_frames`, :func:`load_mask_file`,
-:func:`file_masks`, :func:`geometry_masks`, :func:`synthetic_ego_body`, :func:`resolve_mode`,
+:func:`file_masks`, :class:`KnownBody`, :func:`geometry_masks`, :func:`synthetic_ego_body`, :func:`resolve_mode`,
 :func:`scene_masks`, :class:`SceneMaskCache`, :func:`apply_to_sparse`, :func:`apply_to_dense`.
 
 Some rigs see their own body: DDAD's cameras see the bonnet and the wings at the image bottom. The
@@ -30,9 +30,11 @@ depth onto the body and a dense label covers it. A :class:`SelfMask` per camera 
   than ``max_area_share`` of the image.
 * ``"file"`` (:func:`file_masks`): supplied PNGs, ``<dir>/<scene>/<camera>.png`` or
   ``<dir>/<camera>.png``, non-zero = body, resized (nearest) to the camera's size.
-* ``"geometry"`` (:func:`geometry_masks`): a known body model rendered through each camera's
-  calibration (the synthetic world's ego body, :mod:`labelgen.synthetic.egobody`; recorded in its
-  ``truth/world.json``, :func:`synthetic_ego_body`).
+* ``"geometry"`` (:func:`geometry_masks`): a known body (:class:`KnownBody`): per camera, the mask
+  rendered from a body model through that camera's calibration. The synthetic world renders its ego
+  body (``labelgen.synthetic.egobody``) and stores the masks as
+  ``truth/egomask_<scene>_<camera>.png`` (:func:`synthetic_ego_body` finds them); this module reads
+  masks and never imports the synthetic package (it is a lower layer).
 * ``"none"``: no mask (an all-False array), with the reason.
 
 :func:`scene_masks` picks the source by ``mode`` (:data:`MODES`, :func:`resolve_mode`: ``auto`` =
@@ -70,6 +72,7 @@ __all__ = [
     "sample_frames",
     "load_mask_file",
     "file_masks",
+    "KnownBody",
     "geometry_masks",
     "synthetic_ego_body",
     "resolve_mode",
