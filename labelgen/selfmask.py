@@ -13,21 +13,22 @@ depth onto the body and a dense label covers it. A :class:`SelfMask` per camera 
 
 * ``"data"`` (:func:`compute_scene_masks`): from the scene's own images. The body moves with the
   camera, the world does not: over frames spread across a scene the body's pixels keep their values
-  while the scene behind changes. At a working width of ~240 px (1/8 of DDAD's 1936) and on up to
-  8 frames, a pixel is *static* when no frame (but one in three: a blurred or glaring frame) departs
-  from the per-pixel median by more than ``max(static_abs, static_rel * value)`` in any colour
-  channel (the values themselves, after a per-frame gain for auto exposure, not only their
-  gradients). Sky and featureless road are static
-  too, so a static region is kept only if it is a connected component that touches the bottom border
-  or a side border in the lower half of the image but not the top border (sky does; a vehicle that
-  drives alongside at the same speed is static too, and is seen higher up), and holds *evidence*: enough pixels with
-  texture (gradient magnitude of the median image >= ``texture_min``) that stay the same in every
-  frame (a featureless region cannot prove that it does not move). The kept components are closed,
-  hole-filled, grown by ``margin_px`` working pixels and upsampled to the camera's size. Refusals are
-  explicit (``source = "none"`` with a ``reason``): fewer than ``min_frames`` readable frames; a scene
-  that barely moves (less than ``min_motion_share`` of the image changes by ``change_level`` grey
-  levels: a parked vehicle, where the body cannot be told from the world); a static region larger
-  than ``max_area_share`` of the image.
+  while the scene behind changes. At a working width of ~240 px (1/8 of DDAD's 1936) and on up to 8
+  frames (less those with a frame-wide defect, blurred or clipped), a pixel is *static* when no
+  frame (but one in three: a glare, a drop on the lens) departs from the per-pixel median by more
+  than ``max(static_abs, static_rel * value)`` in luma and ``chroma_tol`` in chroma (the values
+  themselves, after a per-frame gain for auto exposure, not only their gradients). Sky and
+  featureless road are static too, so a static region is kept only if it is a connected component
+  that touches the bottom border or a side border in the lower half of the image but not the top
+  border (sky does; a vehicle that drives alongside at the same speed is static too, and is seen
+  higher up), and holds *evidence*: enough pixels with texture (gradient magnitude of the median
+  image >= ``texture_min``) whose whole 3x3 support is static (a featureless region cannot prove
+  that it does not move). The kept components are closed, hole-filled, grown by ``margin_px``
+  working pixels and upsampled to the camera's size (and grown by ``full_margin_px``). Refusals are
+  explicit (``source = "none"`` with a ``reason``): fewer than ``min_frames`` readable frames; a
+  scene that barely moves (less than ``min_motion_share`` of the image changes by ``change_level``
+  grey levels: a parked vehicle, where the body cannot be told from the world); a static region
+  larger than ``max_area_share`` of the image.
 * ``"file"`` (:func:`file_masks`): supplied PNGs, ``<dir>/<scene>/<camera>.png`` or
   ``<dir>/<camera>.png``, non-zero = body, resized (nearest) to the camera's size.
 * ``"geometry"`` (:func:`geometry_masks`): a known body (:class:`KnownBody`): per camera, the mask
@@ -228,6 +229,10 @@ def masks_from_images(
     w, h = _work_size(w0, h0, params.work_width)
     stats["work_size"] = (w, h)
     small = [cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) if (w, h) != (w0, h0) else im for im in images]
+    small, dropped = _usable_frames(small, params.min_frames)
+    stats["dropped_frames"] = dropped
+    n = len(small)
+    stats["used_frames"] = n
     # Luma and chroma apart: JPEG stores chroma at half resolution and quantises it coarsely, so a
     # moving, strongly coloured edge (a yellow lane line) next to the body shifts the body's chroma by
     # several levels over a whole block; chroma only has to rule out gross colour changes.
@@ -335,6 +340,24 @@ def masks_from_images(
             stats,
         )
     return mask.astype(bool), f"static, textured region at the image border over {n} frames", stats
+
+
+def _usable_frames(frames: list[np.ndarray], min_frames: int) -> tuple[list[np.ndarray], list[str]]:
+    """The frames without a frame-wide defect, and what was dropped: a blurred frame (camera shake:
+    Laplacian variance below 40 % of the frames' median) smears the body's own texture too, and a
+    clipped one (over 30 % of the pixels at <= 5 or >= 250 grey, 20 points above the median frame)
+    has lost it; either would break the static test on the very pixels that are evidence. Never
+    drops below ``min_frames`` (the worst frames go first)."""
+    grey = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames]
+    sharp = np.array([cv2.Laplacian(g, cv2.CV_32F).var() for g in grey])
+    clipped = np.array([np.mean((g <= 5) | (g >= 250)) for g in grey])
+    bad_sharp = sharp < 0.4 * np.median(sharp)
+    bad_clip = (clipped > 0.3) & (clipped > np.median(clipped) + 0.2)
+    badness = np.where(bad_sharp | bad_clip, np.maximum(1.0 - sharp / max(np.median(sharp), 1e-9), clipped), 0.0)
+    order = [int(i) for i in np.argsort(-badness, kind="stable") if badness[i] > 0]
+    drop = set(order[: max(0, len(frames) - min_frames)])
+    why = [f"frame {i}: {'blurred' if bad_sharp[i] else 'clipped'}" for i in sorted(drop)]
+    return [f for i, f in enumerate(frames) if i not in drop], why
 
 
 def _gradient(image: np.ndarray) -> np.ndarray:
