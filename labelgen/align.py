@@ -81,8 +81,11 @@ _ZERO_REL = 1e-11
 ROBUST_TAU = 1.0
 ROBUST_PAIRS = 64
 ROBUST_SEED = 0
-# The majorise-minimise descent of roe_robust takes at most this many steps.
+# The majorise-minimise descent of roe_robust takes at most this many steps; the seeded search runs
+# unless plain ROE's line has every point within tau and is not flatter than this share of the
+# LiDAR's spread (IQR of s d + t over IQR of l).
 ROBUST_MAX_STEPS = 20
+ROBUST_FLAT = 0.5
 # What `[align] method` may name, the default first.
 METHODS = ("roe_robust", "roe", "scale_only", "least_squares")
 _DESCENT_REL = 1e-12
@@ -843,15 +846,31 @@ def _pair_lines(d: np.ndarray, l: np.ndarray, pairs: int, seed: int) -> tuple[np
 def _trunc_objectives(
     s: np.ndarray, t: np.ndarray, d: np.ndarray, l: np.ndarray, w: np.ndarray, tau: float
 ) -> np.ndarray:
-    """``T(s_k, t_k)`` for many lines at once (chunked so memory stays ~ 4 MB)."""
+    """``T(s_k, t_k)`` for many lines at once, in float32 (a search for a start: the caller re-evaluates
+    the one it picks in float64), chunked so memory stays ~ 2 MB."""
     out = np.empty(s.size)
+    dw = (w * d).astype(np.float32)[None, :]
+    ww = w.astype(np.float32)[None, :]
+    lw = (w * l).astype(np.float32)[None, :]
     chunk = max(1, 500_000 // max(d.size, 1))
     for c0 in range(0, s.size, chunk):
-        sk, tk = s[c0 : c0 + chunk, None], t[c0 : c0 + chunk, None]
-        e = w[None, :] * np.abs(sk * d[None, :] + tk - l[None, :])
-        np.minimum(e, tau, out=e)
-        out[c0 : c0 + sk.shape[0]] = e.sum(axis=1)
+        sk = s[c0 : c0 + chunk, None].astype(np.float32)
+        tk = t[c0 : c0 + chunk, None].astype(np.float32)
+        e = sk * dw
+        e += tk * ww
+        e -= lw
+        np.abs(e, out=e)
+        np.minimum(e, np.float32(tau), out=e)
+        out[c0 : c0 + sk.shape[0]] = e.sum(axis=1, dtype=np.float64)
     return out
+
+
+def _flat(s: float, t: float, d: np.ndarray, l: np.ndarray) -> bool:
+    """Whether the line ``s d + t`` is much flatter than the LiDAR over the points (IQR ratio below
+    ``ROBUST_FLAT``): the signature of a fit pulled by leverage points."""
+    ql = np.percentile(l, [25.0, 75.0])
+    qd = np.percentile(d, [25.0, 75.0])
+    return bool(abs(s) * (qd[1] - qd[0]) < ROBUST_FLAT * (ql[1] - ql[0]))
 
 
 def _mm_descent(
@@ -901,14 +920,16 @@ def roe_robust(
 
     Solver (deterministic, not certified; :func:`roe` with ``trunc`` is the certified one):
 
-    1. candidates: the exact plain ROE optimum and the lines through ``pairs`` (64) seeded random
-       point pairs (seed fixed: the pairs depend only on N); the one with the lowest ``T`` starts. (A
-       collapsed plain fit can have every residual below ``tau`` and still a much larger ``T`` than the
-       right line, so the search always runs: 64 x N residuals, ~1 ms at N = 5k.)
-    2. majorise-minimise descent: exact plain ROE on the current inliers ``w |r| < tau`` lowers ``T``
+    1. the exact plain ROE optimum. If no point lies beyond ``tau`` there and its line is not flat
+       against the LiDAR (IQR of ``s d + t`` at least ``ROBUST_FLAT`` = 0.5 of the LiDAR's IQR: a
+       leverage collapse can keep every residual below 100 % when the LiDAR depths span a few x), it
+       is the result, a fixed point of step 3: the common case costs one plain solve.
+    2. else candidates: the lines through ``pairs`` (64) seeded random point pairs (seed fixed: the
+       pairs depend only on N), ``T`` evaluated in float32; the best, if below plain ROE's ``T``
+       (re-evaluated in float64), starts;
+    3. majorise-minimise descent: exact plain ROE on the current inliers ``w |r| < tau`` lowers ``T``
        (``sum_S w |r| + tau |not S| >= T`` with equality at the current line), until the inlier set
-       repeats or ``T`` stops falling (at most ``ROBUST_MAX_STEPS``). When the plain optimum starts
-       and no point lies beyond ``tau`` it is a fixed point: the common case costs one plain solve.
+       repeats or ``T`` stops falling (at most ``ROBUST_MAX_STEPS``).
 
     With 95 % inliers a random pair is two inliers with probability 0.9, so a start in the right basin
     is all but certain (with 50 %: 0.25 per pair, 1 - 1e-8 over 64). Measured
@@ -929,17 +950,20 @@ def roe_robust(
         raise ValueError(f"roe_robust: tau must be a positive finite number, got {tau!r}")
     s, t, _ = _roe_plain(d, l, w)
     e = w * np.abs(s * d + t - l)
+    if not np.any(e >= tau) and not _flat(s, t, d, l):
+        # Every point within tau of plain ROE's line (a fixed point of the descent below) and the line
+        # follows the LiDAR's structure (no leverage collapse): plain ROE's optimum is the result.
+        return _finish(s, t, d, l, w, tau)
     f = float(np.sum(np.minimum(e, tau)))
-    start_is_plain = True
     ps, pt = _pair_lines(d, l, int(pairs), ROBUST_SEED)
     if ps.size:
         vals = _trunc_objectives(ps, pt, d, l, w, tau)
         k = int(np.argmin(vals))
         if vals[k] < f:
-            f, s, t, start_is_plain = float(vals[k]), float(ps[k]), float(pt[k]), False
-    if start_is_plain and not np.any(e >= tau):
-        # plain ROE with every point within tau is a fixed point of the descent below: done
-        return _finish(s, t, d, l, w, tau)
+            # the search ran in float32: re-evaluate the chosen start exactly
+            f1 = _objective(float(ps[k]), float(pt[k]), d, l, w, tau)
+            if f1 < f:
+                f, s, t = f1, float(ps[k]), float(pt[k])
     s, t = _mm_descent(d, l, w, tau, s, t, f, min_points)
     return _finish(s, t, d, l, w, tau)
 
