@@ -45,6 +45,7 @@ Usage::
     .venv/bin/python bench/filter_quality.py --out /tmp/fq --keep   # keep the world and labels
     .venv/bin/python bench/filter_quality.py --recipe "--drop abs_rel=5% --drop delta1=5%"
     .venv/bin/python bench/filter_quality.py --out /tmp/fq --reuse  # re-measure an existing world and build
+    .venv/bin/python bench/filter_quality.py --world /tmp/fq/world --out /tmp/fq2  # label an existing world again
 """
 
 from __future__ import annotations
@@ -407,6 +408,9 @@ def main() -> int:
         help="comma-separated METRIC=P%% drops to measure one by one ('' for none)",
     )
     ap.add_argument("--reuse", action="store_true", help="reuse the world and labels under --out if present")
+    ap.add_argument(
+        "--world", type=Path, default=None, help="label this synthetic world (OUT/world) instead of one generated"
+    )
     ap.add_argument("--collapse-share", type=float, default=0.05, help="share of images with far-depth outliers")
     ap.add_argument("--no-ego-body", action="store_true", help="a world without the ego body in CAM_BACK")
     ap.add_argument(
@@ -423,7 +427,14 @@ def main() -> int:
     t0 = time.perf_counter()
     out = base / "labels"
     reuse = args.reuse and (out / "manifest.json").exists() and any(base.glob("*/truth/injections.json"))
-    if reuse:
+    if args.world is not None:
+        world = args.world  # labelled afresh (unless --reuse finds labels under --out)
+        if not (world / "truth" / "injections.json").is_file():
+            raise SystemExit(f"--world {world}: not a synthetic world (no truth/injections.json)")
+        wj = json.loads((world / "truth" / "world.json").read_text())
+        args.scenes, args.samples = len(wj["scenes"]), wj["parameters"]["samples"]
+        args.seed, args.share = wj["seed"], wj["parameters"]["inject_share"]
+    elif reuse:
         world = next(base.glob("*/truth/injections.json")).parent.parent
     else:
         world = generate_world(
