@@ -330,3 +330,25 @@ def test_real_nuscenes_sample_at_518():
         u, v, z, _ = project_points(rays, rs.label_geometry.K_label, 518, 291, None, 0.0)
         np.testing.assert_array_equal(decode_depth(rs.lidar_depth), zbuffer(u, v, z, 518, 291))
     assert dense >= 3
+
+
+def test_verify_and_inspect_read_the_stored_size(builds):
+    from labelgen.audit.inspect import frame_points, read_rows, render_overlays
+    from labelgen.audit.verify import verify_build
+
+    _, small = builds
+    report = verify_build(small)
+    assert report.ok, report.problems
+    assert report.blobs > 12  # every depth and lidar_depth blob decoded at label_width x label_height
+    w2, h2 = label_size(W, H, N)
+    (row,) = read_rows(small, _first_scene(small), frame=0, camera="CAM_FRONT")
+    overlays, _ = render_overlays(row, np.zeros((H, W, 3), np.uint8))  # a full-size image is resized
+    assert all(img.shape[:2] == (h2, w2) for img in overlays.values())
+    points = frame_points(small, _first_scene(small), frame=0)
+    assert len(points.xyz) == sum(points.counts) > 0
+
+
+def _first_scene(out: Path) -> str:
+    from labelgen.reader import LabelSet
+
+    return LabelSet(out).scenes()[0]
