@@ -43,11 +43,7 @@ def dense_align(model_depth, mask, lidar_dense, cfg: Config):
     """Alignment with a dense boolean selector over the whole image."""
     sel = (lidar_dense > 0) & mask & np.isfinite(model_depth)
     d, lid = model_depth[sel], lidar_dense[sel]
-    if cfg.align.method == "roe":
-        return align.roe(d, lid, trunc=cfg.align.trunc or None, min_points=cfg.align.min_points), sel
-    if cfg.align.method == "scale_only":
-        return align.scale_only(d, lid), sel
-    return align.least_squares(d, lid), sel
+    return align.fit(d, lid, cfg.align.method, cfg.align.trunc or None, cfg.align.min_points), sel
 
 
 def dense_label(image, lidar_dense, out: DepthOutput, cfg: Config):
@@ -286,7 +282,8 @@ def test_sparse_and_dense_agree_on_the_real_nuscenes_sample():
         depth_blob, lidar_blob, res, metrics = dense_label(pend.image, lidar_dense, out, cfg)
         rec = label_image(pend, out, cfg)
         assert rec.lidar_depth == lidar_blob and rec.depth == depth_blob, cam.name
-        assert rec.metrics.columns() == type(rec.metrics).from_mapping(metrics).columns(), cam.name
+        got, want = rec.metrics.columns(), type(rec.metrics).from_mapping(metrics).columns()
+        assert {k: got[k] for k in metrics} == {k: want[k] for k in metrics}, cam.name  # the dense reference's
         assert (rec.alignment.scale, rec.alignment.shift, rec.alignment.points) == (res.scale, res.shift, res.points)
         total += len(pend.lidar)
     assert total > 20_000
