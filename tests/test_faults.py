@@ -66,10 +66,16 @@ def _subprocess_build(args: list[str], env_extra: dict[str, str]) -> subprocess.
     )
 
 
-_CASES = [(p, 1) for p in POINTS] + [(p, 2) for p in ("row_group", "rename", "record_rename", "manifest_rename")]
+# Three kills (mid-shard, before the rename, in the manifest) run in the default suite; the other
+# points and the two-worker cases are marked slow (CI runs them: `pytest -m slow`).
+_FAST = {("row_group", 1), ("rename", 1), ("manifest_rename", 1)}
+_CASES = [
+    pytest.param(p, w, id=f"{p}-w{w}", marks=() if (p, w) in _FAST else pytest.mark.slow)
+    for p, w in [(p, 1) for p in POINTS] + [(p, 2) for p in ("row_group", "rename", "record_rename", "manifest_rename")]
+]
 
 
-@pytest.mark.parametrize("point, workers", _CASES, ids=[f"{p}-w{w}" for p, w in _CASES])
+@pytest.mark.parametrize("point, workers", _CASES)
 def test_a_kill_at_any_write_point_resumes_to_identical_files(world, reference, tmp_path, point, workers):
     out = tmp_path / "labels"
     args = _args(world, out, "--workers", str(workers))

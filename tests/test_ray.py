@@ -22,6 +22,9 @@ from labelgen.depth.base import DepthOutput  # noqa: E402
 from labelgen.scene_task import open_adapter  # noqa: E402
 
 TESTS = Path(__file__).resolve().parent
+# A real Ray cluster takes a while to start and its tests a minute or two: CI runs them (`pytest -m slow`).
+pytestmark = pytest.mark.slow
+
 MODEL = "python:test_ray:make_model"
 
 
