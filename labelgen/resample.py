@@ -66,9 +66,12 @@ def label_size(width: int, height: int, long_side: int) -> tuple[int, int]:
 
 
 def scale_K(K: np.ndarray, width: int, height: int, new_width: int, new_height: int) -> np.ndarray:
-    """(3, 3) float64 ``diag(W'/W, H'/H, 1) @ K``: the intrinsics of the resized image."""
-    S = np.diag([new_width / width, new_height / height, 1.0])
-    return S @ np.asarray(K, dtype=np.float64).reshape(3, 3)
+    """(3, 3) float64 ``diag(W'/W, H'/H, 1) @ K``: the intrinsics of the resized image (``K`` itself
+    for an unchanged or an empty size, e.g. an error row's placeholder geometry)."""
+    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    if (new_width, new_height) == (width, height) or width <= 0 or height <= 0:
+        return K.copy()
+    return np.diag([new_width / width, new_height / height, 1.0]) @ K
 
 
 def target_index(n_src: int, n_dst: int) -> np.ndarray:
