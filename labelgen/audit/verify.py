@@ -391,7 +391,7 @@ def _verify_shard(out: Path, info: _Scene, entry: dict[str, Any], report: Verify
     except Exception as exc:  # noqa: BLE001 - a page that fails to decompress or parse is a finding
         report.problem(rel, f"data pages do not read ({_why(exc)}); rebuild the scene")
         return
-    others = sorted({k[0] for k in keys if k[0] != info.scene})
+    others = sorted({k[0] for k in keys if k[0] != info.scene}, key=str)
     if others:
         report.problem(rel, f"holds rows of other scenes ({', '.join(map(repr, others[:5]))}): a scene in two files")
     dups = [k for k, n in Counter(keys).items() if n > 1]
@@ -590,7 +590,8 @@ def _verify_totals(manifest: dict[str, Any], scenes: dict[str, _Scene], report: 
             report.problem(MANIFEST_NAME, f"totals.{key} is {totals[key]} but the build holds {value}")
     for key, counter in (("patterns", patterns), ("rules", rules)):
         got = manifest.get(key)
-        want = dict(sorted((k, v) for k, v in counter.items() if v))
+        # str keys: a corrupt page can decode to None entries, which must be reported, not crash the sort
+        want = dict(sorted(((k, v) for k, v in counter.items() if v), key=lambda kv: str(kv[0])))
         if isinstance(got, dict) and {k: v for k, v in got.items() if v} != want:
             report.problem(MANIFEST_NAME, f"{key} {got} differ from the sums over the verdict tables {want}")
 

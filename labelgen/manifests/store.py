@@ -143,8 +143,8 @@ def verdict_summary(rows: Iterable[dict[str, Any]], errors: Iterable[bool]) -> d
         "accepted": n_acc,
         "rejected": n_rej,
         "errors": n_err,
-        "patterns": dict(sorted(patterns.items())),
-        "rules": dict(sorted(rules.items())),
+        "patterns": dict(sorted(patterns.items(), key=lambda kv: str(kv[0]))),
+        "rules": dict(sorted(rules.items(), key=lambda kv: str(kv[0]))),
     }
 
 
