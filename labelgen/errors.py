@@ -20,8 +20,7 @@ from __future__ import annotations
 import errno as _errno
 import os
 
-__all__ = [
-    "CodecError","LabelgenError", "BuildFolderError", "StorageError", "os_error_message"]
+__all__ = ["CodecError", "DatasetError", "LabelgenError", "BuildFolderError", "StorageError", "os_error_message"]
 
 
 class LabelgenError(Exception):
@@ -102,3 +101,9 @@ class ConfigError(LabelgenError, ValueError):
 
 class CodecError(LabelgenError, ValueError):
     """A depth blob does not decode, or a codec name is not known."""
+
+
+class DatasetError(LabelgenError, RuntimeError):
+    """A dataset file is missing or malformed, or an adapter option is wrong; the message names the
+    file (or option) and the fix. A :class:`LabelgenError` (one line for the command line), still a
+    ``RuntimeError`` for callers that catch that. Re-exported by :mod:`labelgen.adapters`."""

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from labelgen.errors import DatasetError
+
 
 @dataclass
 class Camera:
@@ -97,7 +99,7 @@ class Frame:
 
     ``error``: why the frame's LiDAR/ego pose cannot be used (a bad pose record; the message names
     the file and record). Then ``T_world_ego`` is the identity (a finite placeholder) and
-    ``load_points`` raises a :class:`~labelgen.adapters.DatasetError` with that message, so every
+    ``load_points`` raises a :class:`~labelgen.errors.DatasetError` with that message, so every
     row of the frame carries it. A frame built with a non-finite ``T_world_ego`` gets such an
     ``error`` by itself (safety net; adapters validate earlier with better messages).
     """
@@ -175,6 +177,4 @@ def _camera_geometry_problem(camera: Camera) -> str | None:
 
 
 def _raise_frame_error(message: str) -> np.ndarray:
-    from labelgen.adapters import DatasetError  # here: labelgen.adapters imports this module
-
     raise DatasetError(message)

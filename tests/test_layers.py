@@ -65,15 +65,7 @@ LAYER_NAMES = {
 
 # Known violations (importer, imported), being fixed elsewhere. Each entry must still be a real
 # violation (the test fails on a stale entry, so the list only shrinks); never add to it.
-KNOWN: set[tuple[str, str]] = {
-    # types._raise_frame_error imports DatasetError lazily (upward, and closes a cycle through
-    # adapters); the fix: raise an error class from labelgen.errors (level 0) instead.
-    ("labelgen.types", "labelgen.adapters"),
-    # Adapter.__init__ imports adapters.sampling.check_exclusive lazily while sampling imports the
-    # package (DatasetError, option) at module level; the fix: option checks in sampling, or the
-    # shared pieces in a module that imports neither.
-    ("labelgen.adapters", "labelgen.adapters.sampling"),
-}
+KNOWN: set[tuple[str, str]] = set()  # no exceptions: every import follows the layers
 
 
 @dataclass(frozen=True)

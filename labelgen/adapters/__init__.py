@@ -45,7 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from labelgen.errors import LabelgenError
+from labelgen.errors import DatasetError
 from labelgen.types import Frame, Scene
 
 __all__ = [
@@ -66,12 +66,6 @@ __all__ = [
     "file_sha256",
     "cache_dir",
 ]
-
-
-class DatasetError(LabelgenError, RuntimeError):
-    """A dataset file is missing or malformed, or an adapter option is wrong; the message names the
-    file (or option) and the fix. A :class:`~labelgen.errors.LabelgenError` (one line for the
-    command line), still a ``RuntimeError`` for callers that catch that."""
 
 
 # ------------------------------------------------------------------------------------------------
@@ -304,6 +298,19 @@ def make_options(cls_or_name: type[Adapter] | str, raw: Mapping[str, Any] | None
 # Pairs of options that must not both be given explicitly (the first one not None): ``stride``
 # (every stride-th native frame, kept for compatibility) and ``rate_hz`` (subsampling by time).
 _EXCLUSIVE_OPTIONS: tuple[tuple[str, str], ...] = (("stride", "rate_hz"),)
+DEFAULT_RATE_HZ = 2.0  # DVGT's label rate (the rate_hz option's default, labelgen.adapters.sampling)
+
+
+def check_exclusive(dataset: str, options: Any) -> None:
+    """Refuse ``stride`` given together with a non-default ``rate_hz`` (an ``Options`` built directly;
+    :func:`make_options` also refuses both keys given explicitly)."""
+    stride = getattr(options, "stride", None)
+    rate = getattr(options, "rate_hz", DEFAULT_RATE_HZ)
+    if stride is not None and rate != DEFAULT_RATE_HZ:
+        raise DatasetError(
+            f"{dataset} options stride={stride} and rate_hz={rate:g} exclude each other; give one "
+            "(rate_hz subsamples by time, stride keeps every stride-th native frame)"
+        )
 
 
 def _check_options(dataset: str, options: Any) -> None:
@@ -512,8 +519,6 @@ class Adapter(ABC):
                 "for raw values"
             )
         _check_options(self.name, options)
-        from labelgen.adapters.sampling import check_exclusive  # here: sampling imports this module
-
         check_exclusive(self.name, options)
         self.options = options
         self._identity: dict[str, Any] | None = None

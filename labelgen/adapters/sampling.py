@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from labelgen.adapters import DatasetError, option
+from labelgen.adapters import DEFAULT_RATE_HZ, check_exclusive, option
 
 __all__ = [
     "DEFAULT_RATE_HZ",
@@ -37,8 +37,6 @@ __all__ = [
     "check_exclusive",
     "keeps_all",
 ]
-
-DEFAULT_RATE_HZ = 2.0  # DVGT's label rate
 
 
 def rate_option(native: str = "") -> Any:
@@ -59,18 +57,6 @@ def stride_option(native: str) -> Any:
         f"keep every stride-th native frame instead of using rate_hz ({native}); not together with rate_hz",
         min=1,
     )
-
-
-def check_exclusive(dataset: str, options: Any) -> None:
-    """Refuse ``stride`` given together with a non-default ``rate_hz`` (an ``Options`` built directly;
-    :func:`labelgen.adapters.make_options` also refuses both keys given explicitly)."""
-    stride = getattr(options, "stride", None)
-    rate = getattr(options, "rate_hz", DEFAULT_RATE_HZ)
-    if stride is not None and rate != DEFAULT_RATE_HZ:
-        raise DatasetError(
-            f"{dataset} options stride={stride} and rate_hz={rate:g} exclude each other; give one "
-            "(rate_hz subsamples by time, stride keeps every stride-th native frame)"
-        )
 
 
 def keeps_all(rate_hz: float) -> bool:
