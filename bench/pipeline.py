@@ -259,7 +259,6 @@ def _stage_pass_all(adapter, scenes, model, cfg, out: Path):
 
 def _stage_pass(scene, frames, model, cfg):
     """Stages of one scene's ``frames``; returns (CPU seconds per stage, images, label rows)."""
-    from labelgen import align
     from labelgen.depth.base import predict_checked
     from labelgen.filters import metrics as M
     from labelgen.manifests.codec import encode_depth
@@ -282,9 +281,7 @@ def _stage_pass(scene, frames, model, cfg):
     records = []
     clock = time.process_time
     settings = SceneSettings.from_config(cfg)
-    fit = functools.partial(
-        align.fit, method=settings.align_method, trunc=settings.align_trunc, min_points=settings.align_min_points
-    )
+    fit = settings.fit
 
     def timed(name, fn, *a, **k):
         t0 = clock()

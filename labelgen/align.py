@@ -35,8 +35,10 @@ Conventions of every result:
 
 from __future__ import annotations
 
+import functools
 import heapq
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -966,6 +968,12 @@ def roe_robust(
                 f, s, t = f1, float(ps[k]), float(pt[k])
     s, t = _mm_descent(d, l, w, tau, s, t, f, min_points)
     return _finish(s, t, d, l, w, tau)
+
+
+def fitter(method: str = "roe_robust", trunc: float | None = None, min_points: int = 2) -> Callable[..., AlignResult]:
+    """:func:`fit` with the ``[align]`` settings bound: ``fitter(...)(model_depth, lidar_depth)``
+    (what the pipeline, the metrics' split fits, ``labelgen upgrade`` and the benchmarks call)."""
+    return functools.partial(fit, method=method, trunc=trunc or None, min_points=int(min_points))
 
 
 def fit(

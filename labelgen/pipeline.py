@@ -91,6 +91,11 @@ class SceneSettings:
     lidar_codec: str = SPARSE_CODEC  # the LiDAR label's codec (output.lidar_codec)
     label_long_side: int = 0  # stored label size (output.label_long_side; 0 = full resolution)
 
+    @functools.cached_property
+    def fit(self) -> Any:
+        """The scene's alignment as ``fit(model_depth, lidar_depth)`` (:func:`labelgen.align.fitter`)."""
+        return align.fitter(self.align_method, self.align_trunc, self.align_min_points)
+
     @classmethod
     def from_config(cls, cfg: Config | SceneSettings) -> SceneSettings:
         if isinstance(cfg, SceneSettings):
@@ -215,9 +220,6 @@ def label_image(
         if pending.self_mask is not None:  # no label on the ego vehicle's body
             aligned = apply_to_dense(aligned, pending.self_mask)
         rec.depth = encode_stored_depth(aligned, rec.label_geometry, settings.depth_codec)
-    fit = functools.partial(
-        align.fit, method=settings.align_method, trunc=settings.align_trunc, min_points=settings.align_min_points
-    )
     metrics = compute_metrics(
         # compute_metrics reads the image only through metrics.grey (exposure, sharpness): convert once
         grey(pending.image),
@@ -226,7 +228,7 @@ def label_image(
         aligned,
         model_depth=output.depth,
         alignment=res,
-        fit=fit,
+        fit=settings.fit,
         mask_source=output.mask_source,
     )
     rec.metrics = Metrics.from_mapping(metrics)

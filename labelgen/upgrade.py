@@ -25,7 +25,6 @@ Public: :func:`upgrade_build`, :func:`transcode_build`, :func:`folder_schema_ver
 from __future__ import annotations
 
 import copy
-import functools
 import json
 import os
 from collections.abc import Iterator
@@ -292,12 +291,7 @@ def _fit_of(meta: dict[str, Any]) -> Any:
     """The build's alignment method as a ``fit(d, l)`` (an old shard without one: plain ROE, the
     default of the labelgen that wrote it)."""
     cfg = ((meta.get("config") or {}).get("align")) or {}
-    return functools.partial(
-        align.fit,
-        method=cfg.get("method", "roe"),
-        trunc=cfg.get("trunc") or None,
-        min_points=int(cfg.get("min_points", 2)),
-    )
+    return align.fitter(cfg.get("method", "roe"), cfg.get("trunc"), cfg.get("min_points", 2))
 
 
 def _upgraded_rows(path: Path, meta: dict[str, Any], batch_rows: int) -> Iterator[dict[str, Any]]:

@@ -14,7 +14,6 @@ The filter is dataset-agnostic: it sees only the metrics and the thresholds of t
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 from labelgen import align
@@ -35,11 +34,10 @@ def judge(pending: Any, output: Any, aligned: Any, result: Any, cfg: Any) -> dic
     """
 
     align_cfg = getattr(cfg, "align", None)
-    fit = functools.partial(
-        align.fit,
-        method=getattr(align_cfg, "method", "roe_robust"),
-        trunc=getattr(align_cfg, "trunc", 0.0) or None,
-        min_points=getattr(align_cfg, "min_points", 2),
+    fit = align.fitter(
+        getattr(align_cfg, "method", "roe_robust"),
+        getattr(align_cfg, "trunc", None),
+        getattr(align_cfg, "min_points", 2),
     )
     metrics = compute_metrics(
         pending.image,

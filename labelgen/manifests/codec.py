@@ -112,6 +112,7 @@ _BOUNDS: dict[str, tuple[float, float]] = {
 
 # CodecError lives in labelgen.errors (the sparse codec raises it too, without importing this module).
 
+
 class CodecUnavailableError(CodecError):
     """The codec needs an optional package that is not installed."""
 
