@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from buildkit import nuscenes_build_args as build_args
 from click.testing import CliRunner
 
 from labelgen.cli import cli
@@ -27,24 +28,6 @@ def world(tmp_path_factory) -> Path:
     from labelgen.synthetic import generate_world
 
     return Path(generate_world(tmp_path_factory.mktemp("world"), **WORLD_KW).root)
-
-
-def build_args(root: Path, out: Path, *extra: str) -> list[str]:
-    return [
-        "build",
-        "--dataset",
-        "nuscenes",
-        "--root",
-        str(root),
-        "--version",
-        "v1.0-mini",
-        "--model",
-        "sim",
-        "--out",
-        str(out),
-        "--quiet",
-        *extra,
-    ]
 
 
 def read_rows(out: Path) -> dict[str, list[dict]]:

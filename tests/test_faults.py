@@ -10,6 +10,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from buildkit import folder_files as _files
+from buildkit import nuscenes_build_args as _args
 from click.testing import CliRunner
 
 from labelgen.cli import cli
@@ -26,37 +28,12 @@ def world(tmp_path_factory) -> Path:
     return Path(generate_world(root, scenes=3, samples=1, seed=5, width=160, height=96, inject=False).root)
 
 
-def _args(root: Path, out: Path, *extra: str, model: str = "sim") -> list[str]:
-    return [
-        "build",
-        "--dataset",
-        "nuscenes",
-        "--root",
-        str(root),
-        "--version",
-        "v1.0-mini",
-        "--model",
-        model,
-        "--out",
-        str(out),
-        "--quiet",
-        *extra,
-    ]
-
-
 @pytest.fixture(scope="module")
 def reference(world, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ref") / "labels"
     result = CliRunner().invoke(cli, _args(world, out))
     assert result.exit_code == 0, result.output
     return out
-
-
-def _files(out: Path) -> dict[str, bytes]:
-    """The bytes of every shard and verdict table, and the manifest."""
-    files = {str(p.relative_to(out)): p.read_bytes() for sub in ("shards", "verdicts") for p in (out / sub).iterdir()}
-    files["manifest.json"] = (out / "manifest.json").read_bytes()
-    return files
 
 
 def _subprocess_build(args: list[str], env_extra: dict[str, str]) -> subprocess.CompletedProcess:

@@ -11,6 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
+from buildkit import folder_files as _files
+from buildkit import nuscenes_build_args as _args
 from click.testing import CliRunner
 
 from labelgen.cli import cli
@@ -24,17 +26,6 @@ def world(tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("partsworld")
     return Path(generate_world(root, scenes=4, samples=1, seed=9, width=160, height=96, inject=False).root)
-
-
-def _args(root: Path, out: Path, *extra: str) -> list[str]:
-    base = ["build", "--dataset", "nuscenes", "--root", str(root), "--version", "v1.0-mini", "--model", "sim"]
-    return [*base, "--out", str(out), "--quiet", *extra]
-
-
-def _files(out: Path) -> dict[str, bytes]:
-    files = {str(p.relative_to(out)): p.read_bytes() for sub in ("shards", "verdicts") for p in (out / sub).iterdir()}
-    files["manifest.json"] = (out / "manifest.json").read_bytes()
-    return files
 
 
 @pytest.fixture(scope="module")

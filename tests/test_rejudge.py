@@ -10,6 +10,7 @@ import counting_model
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from buildkit import nuscenes_build_args
 from click.testing import CliRunner
 
 from labelgen.cli import cli
@@ -28,8 +29,7 @@ def world(tmp_path_factory) -> Path:
 
 
 def _build(root: Path, out: Path, *extra: str, model: str = MODEL):
-    args = ["build", "--dataset", "nuscenes", "--root", str(root), "--version", "v1.0-mini", "--model", model]
-    return CliRunner().invoke(cli, [*args, "--out", str(out), "--quiet", *extra])
+    return CliRunner().invoke(cli, nuscenes_build_args(root, out, *extra, model=model))
 
 
 @pytest.fixture(scope="module")

@@ -25,6 +25,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from buildkit import flip_in_column, nuscenes_build_args
 from click.testing import CliRunner
 
 from labelgen.cli import cli
@@ -40,15 +41,10 @@ def world(tmp_path_factory) -> Path:
     return Path(generate_world(root, scenes=2, samples=2, seed=2, width=160, height=96, inject=True).root)
 
 
-def _build_args(root: Path, out: Path) -> list[str]:
-    base = ["build", "--dataset", "nuscenes", "--root", str(root), "--version", "v1.0-mini", "--model", "sim"]
-    return [*base, "--out", str(out), "--quiet"]
-
-
 @pytest.fixture(scope="module")
 def built(world, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("built") / "labels"
-    result = CliRunner().invoke(cli, _build_args(world, out))
+    result = CliRunner().invoke(cli, nuscenes_build_args(world, out))
     assert result.exit_code == 0, result.output
     assert LabelSet(out, verify=True).scenes()  # the untouched build passes every check
     return out
@@ -82,17 +78,6 @@ def _write_manifest(out: Path, manifest: dict) -> None:
 # --- byte flips ---------------------------------------------------------------------------------
 
 
-def _flip_in_column(path: Path, column: str) -> None:
-    """Flip one byte inside ``column``'s first column chunk (its data pages), keeping the size."""
-    md = pq.ParquetFile(path).metadata
-    idx = md.schema.to_arrow_schema().get_field_index(column)
-    col = md.row_group(0).column(idx)
-    start = col.dictionary_page_offset or col.data_page_offset
-    data = bytearray(path.read_bytes())
-    data[start + col.total_compressed_size // 2] ^= 0x5A
-    path.write_bytes(bytes(data))
-
-
 @pytest.mark.parametrize(
     ("folder", "column"),
     [("shards", "K"), ("shards", "abs_rel"), ("shards", "depth"), ("verdicts", "reasons"), ("shards", "footer")],
@@ -106,7 +91,7 @@ def test_a_same_size_byte_flip_is_caught_by_verify_and_refused_with_verify_true(
         data[-20] ^= 0x5A
         path.write_bytes(bytes(data))
     else:
-        _flip_in_column(path, column)
+        flip_in_column(path, column)
     assert path.read_bytes() != before and path.stat().st_size == len(before)
 
     result = _verify_cmd(out)
@@ -345,7 +330,7 @@ def test_foreign_files_in_the_folders_are_findings_and_do_not_break_readers_or_b
     for open_ in OPENERS.values():
         open_(out, True)
 
-    result = CliRunner().invoke(cli, _build_args(world, out))
+    result = CliRunner().invoke(cli, nuscenes_build_args(world, out))
     assert result.exit_code == 0, result.output
     assert "0 built, 2 resumed" in result.output
     after = _manifest(out)

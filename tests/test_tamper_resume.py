@@ -7,8 +7,9 @@ import os
 import shutil
 from pathlib import Path
 
-import pyarrow.parquet as pq
 import pytest
+from buildkit import flip_in_column
+from buildkit import nuscenes_build_args as _args
 from click.testing import CliRunner
 
 from labelgen.cli import cli
@@ -23,28 +24,11 @@ def world(tmp_path_factory) -> Path:
     return Path(generate_world(root, scenes=2, samples=1, seed=4, width=160, height=96, inject=False).root)
 
 
-def _args(root: Path, out: Path) -> list[str]:
-    base = ["build", "--dataset", "nuscenes", "--root", str(root), "--version", "v1.0-mini", "--model", "sim"]
-    return [*base, "--out", str(out), "--quiet"]
-
-
 @pytest.fixture(scope="module")
 def built(world, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("built") / "labels"
     assert CliRunner().invoke(cli, _args(world, out)).exit_code == 0
     return out
-
-
-def _flip_in_column(path: Path, column: str) -> None:
-    """Flip one byte inside ``column``'s first data page, keeping the file size."""
-    md = pq.ParquetFile(path).metadata
-    idx = md.schema.to_arrow_schema().get_field_index(column)
-    col = md.row_group(0).column(idx)
-    start = col.dictionary_page_offset or col.data_page_offset
-    offset = start + col.total_compressed_size - 3
-    data = bytearray(path.read_bytes())
-    data[offset] ^= 0x5A
-    path.write_bytes(bytes(data))
 
 
 @pytest.mark.parametrize("column", ["K", "abs_rel", "depth", "patterns_footer"])
@@ -58,7 +42,7 @@ def test_a_changed_shard_is_rebuilt_on_resume_and_named(world, built, tmp_path, 
         data[-20] ^= 0x5A
         path.write_bytes(bytes(data))
     else:
-        _flip_in_column(path, column)
+        flip_in_column(path, column, where="end")
     assert path.read_bytes() != original and len(path.read_bytes()) == len(original)
     result = CliRunner().invoke(cli, _args(world, out))
     assert result.exit_code == 0, result.output
@@ -76,7 +60,7 @@ def test_a_byte_flip_that_keeps_size_and_mtime_is_never_written_into_the_manifes
     path = sorted((out / "shards").glob("*.parquet"))[0]
     recorded = json.loads((out / "manifest.json").read_text())["shards"][0]["sha256"]
     st = path.stat()
-    _flip_in_column(path, "K")
+    flip_in_column(path, "K", where="end")
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
     result = CliRunner().invoke(cli, _args(world, out))
     assert result.exit_code == 0 and "0 built, 2 resumed" in result.output  # cheap checks pass...
