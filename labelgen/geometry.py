@@ -279,13 +279,19 @@ def _zbuffer_sparse(
     z32 = np.asarray(z, dtype=np.float32)
     if len(z32) and not z32.min() > 0:
         raise ValueError("zbuffer: depths must be > 0 (0 means no value)")
-    key = (row * width + col) << 31
-    key |= z32.view(np.int32).astype(np.int64)
+    return zbuffer_linear(row * width + col, z32)
+
+
+def zbuffer_linear(lin: np.ndarray, z32: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest return per linear pixel index: sorted unique ``lin`` and their float32 depths
+    (``z32`` > 0). One sort of the int64 key ``pixel << 31 | bits(depth)`` (see :func:`_zbuffer_sparse`)."""
+    key = np.asarray(lin, dtype=np.int64) << 31
+    key |= np.asarray(z32, dtype=np.float32).view(np.int32).astype(np.int64)
     key.sort()
-    lin = key >> 31
+    pix = key >> 31
     first = np.empty(len(key), dtype=bool)
     first[:1] = True
-    np.not_equal(lin[1:], lin[:-1], out=first[1:])
+    np.not_equal(pix[1:], pix[:-1], out=first[1:])
     key = key[first]
     return key >> 31, (key & 0x7FFFFFFF).astype(np.int32).view(np.float32)
 

@@ -50,7 +50,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from labelgen.geometry import SparseDepth
+from labelgen.geometry import SparseDepth, zbuffer_linear
 
 __all__ = ["label_size", "scale_K", "target_index", "resample_depth", "resample_sparse", "aligned_depth"]
 
@@ -157,20 +157,10 @@ def resample_sparse(lidar: SparseDepth, new_width: int, new_height: int) -> Spar
     cols = lin - rows * width
     r2 = ((2 * rows + 1) * new_height) // (2 * height)
     c2 = ((2 * cols + 1) * new_width) // (2 * width)
-    z32 = np.asarray(lidar.depth, dtype=np.float32)
-    # Positive float32 values order like their bit patterns: one sort of (pixel << 31 | bits) puts
-    # each target pixel's nearest return first (as labelgen.geometry's z-buffer does).
-    key = (r2 * new_width + c2) << 31
-    key |= z32.view(np.int32).astype(np.int64)
-    key.sort()
-    pix = key >> 31
-    first = np.empty(len(key), dtype=bool)
-    first[:1] = True
-    np.not_equal(pix[1:], pix[:-1], out=first[1:])
-    key = key[first]
+    lin2, depth = zbuffer_linear(r2 * new_width + c2, lidar.depth)  # nearest return per target pixel
     return SparseDepth(
-        lin=key >> 31,
-        depth=(key & 0x7FFFFFFF).astype(np.int32).view(np.float32),
+        lin=lin2,
+        depth=depth,
         width=int(new_width),
         height=int(new_height),
     )
