@@ -188,23 +188,27 @@ def _upgrade_schema(out: Path, version: Any) -> str:
 _WRITER_KEYS = ("codec", "codecs", "units")  # write_shard records these from the codecs it is given
 
 
-def _transcoded_rows(path: Path, target: str, source: str, batch_rows: int) -> Iterator[dict[str, Any]]:
+def _label_rows(path: Path, batch_rows: int) -> Iterator[dict[str, Any]]:
+    """A shard's rows with every current label field (a column the shard predates reads as null),
+    a batch of ``batch_rows`` at a time."""
     pf = pq.ParquetFile(path)
     names = pf.schema_arrow.names
     for batch in pf.iter_batches(batch_size=batch_rows):
         cols = {name: batch.column(name).to_pylist() for name in batch.schema.names}
         for i in range(batch.num_rows):
-            row = {name: (cols[name][i] if name in names else None) for name in LABEL_FIELDS}
-            blob = row["depth"]
-            if blob is not None:
-                try:
-                    row["depth"] = encode_depth(decode_depth(blob, source), target)
-                except CodecError as exc:
-                    where = f"scene {row['scene']} frame {row['frame_index']} {row['camera']}"
-                    raise LabelgenError(
-                        f"{path}: depth of {where} does not decode ({exc}); rebuild the scene"
-                    ) from None
-            yield row
+            yield {name: (cols[name][i] if name in names else None) for name in LABEL_FIELDS}
+
+
+def _transcoded_rows(path: Path, target: str, source: str, batch_rows: int) -> Iterator[dict[str, Any]]:
+    for row in _label_rows(path, batch_rows):
+        blob = row["depth"]
+        if blob is not None:
+            try:
+                row["depth"] = encode_depth(decode_depth(blob, source), target)
+            except CodecError as exc:
+                where = f"scene {row['scene']} frame {row['frame_index']} {row['camera']}"
+                raise LabelgenError(f"{path}: depth of {where} does not decode ({exc}); rebuild the scene") from None
+        yield row
 
 
 def _refresh_record(out: Path, rec: dict[str, Any], path: Path) -> None:
@@ -297,25 +301,18 @@ def _fit_of(meta: dict[str, Any]) -> Any:
 def _upgraded_rows(path: Path, meta: dict[str, Any], batch_rows: int) -> Iterator[dict[str, Any]]:
     codecs = shard_codecs(meta)
     fit = _fit_of(meta)
-    pf = pq.ParquetFile(path)
-    names = pf.schema_arrow.names
-    for batch in pf.iter_batches(batch_size=batch_rows):
-        cols = {name: batch.column(name).to_pylist() for name in batch.schema.names}
-        for i in range(batch.num_rows):
-            row = {name: (cols[name][i] if name in names else None) for name in LABEL_FIELDS}
-            row["mask_source"] = row.get("mask_source") or "unknown"
-            if row["error"] is None and row["depth"] is not None and row["lidar_depth"] is not None:
-                where = f"scene {row['scene']} frame {row['frame_index']} {row['camera']}"
-                try:
-                    aligned = decode_depth(row["depth"], codecs["depth"])
-                    lidar = decode_depth(row["lidar_depth"], codecs["lidar_depth"])
-                except CodecError as exc:
-                    raise LabelgenError(
-                        f"{path}: a blob of {where} does not decode ({exc}); rebuild the scene"
-                    ) from None
-                values = stored_fit_metrics(aligned, lidar, row["shift"] or 0.0, fit)
-                row.update(Metrics.from_mapping({**{k: row[k] for k in METRIC_NAMES}, **values}).columns())
-            yield row
+    for row in _label_rows(path, batch_rows):
+        row["mask_source"] = row.get("mask_source") or "unknown"
+        if row["error"] is None and row["depth"] is not None and row["lidar_depth"] is not None:
+            where = f"scene {row['scene']} frame {row['frame_index']} {row['camera']}"
+            try:
+                aligned = decode_depth(row["depth"], codecs["depth"])
+                lidar = decode_depth(row["lidar_depth"], codecs["lidar_depth"])
+            except CodecError as exc:
+                raise LabelgenError(f"{path}: a blob of {where} does not decode ({exc}); rebuild the scene") from None
+            values = stored_fit_metrics(aligned, lidar, row["shift"] or 0.0, fit)
+            row.update(Metrics.from_mapping({**{k: row[k] for k in METRIC_NAMES}, **values}).columns())
+        yield row
 
 
 def upgrade_scene_metrics(out: Path, rec: dict[str, Any], thresholds: dict[str, float] | None = None) -> dict[str, Any]:
