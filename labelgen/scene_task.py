@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labelgen.adapters import Adapter
+from labelgen import adapters
+from labelgen.adapters import Adapter, has_option
 from labelgen.config import Config
 from labelgen.filters.rules import RULE_INPUTS, RULES, RULES_VERSION, evaluate
 from labelgen.manifests.schema import KEY
@@ -66,11 +67,8 @@ class BuildRequest:
 
     def options(self) -> dict[str, Any]:
         """The adapter options of the request, with ``sweeps`` from ``[lidar]`` where the adapter has it."""
-        import labelgen.adapters as adapters
-
         opts = dict(self.adapter_options)
-        has = getattr(adapters, "has_option", None)
-        if has is None or has(adapters.get_adapter(self.dataset), "sweeps"):
+        if has_option(self.dataset, "sweeps"):
             opts.setdefault("sweeps", self.config.lidar.sweeps)
         return opts
 
@@ -104,14 +102,9 @@ _MODELS: dict[tuple, Any] = {}
 def open_adapter(req: BuildRequest) -> Adapter:
     key = req.adapter_key()
     if key not in _ADAPTERS:
-        import labelgen.adapters as adapters
-
-        make = getattr(adapters, "open_adapter", None)
-        if make is not None:
-            _ADAPTERS[key] = make(req.dataset, req.root, version=req.version, split=req.split, options=req.options())
-        else:  # pragma: no cover - older adapter registry
-            cls = adapters.get_adapter(req.dataset)
-            _ADAPTERS[key] = cls(req.root, version=req.version, split=req.split, **req.options())
+        _ADAPTERS[key] = adapters.open_adapter(
+            req.dataset, req.root, version=req.version, split=req.split, options=req.options()
+        )
     return _ADAPTERS[key]
 
 
