@@ -89,14 +89,12 @@ class BuildSummary:
 def selection(req: BuildRequest, adapter: Any) -> dict[str, Any]:
     """The dataset part of the label hash: dataset, version, split, the adapter's effective options
     (defaults included) and an identity of its input files (survives moving the root)."""
-    eff = getattr(adapter, "effective_options", None)
-    ident = getattr(adapter, "data_identity", None)
     return {
         "dataset": req.dataset,
         "version": req.version,
         "split": req.split,
-        "options": eff() if callable(eff) else dict(req.options()),
-        "data": ident() if callable(ident) else None,
+        "options": adapter.effective_options(),
+        "data": adapter.data_identity(),
     }
 
 
@@ -199,7 +197,7 @@ def run_build(
     t0 = time.perf_counter()
     out = Path(req.out)
     adapter = scene_task.open_adapter(req)
-    scenes = select_scenes(adapter, req.scenes, req.limit, getattr(req, "part", None))
+    scenes = select_scenes(adapter, req.scenes, req.limit, req.part)
     _refuse_other_dataset(out, req)
     fingerprint = model_fingerprint(
         req.model, dataset_root=req.root, model_spec=req.model_spec, load=lambda: scene_task.open_model(req)
@@ -235,7 +233,7 @@ def run_build(
         summary = _run_planned(
             req, executor, show_progress, executor_options, out, plan, results, notes, t0, label_meta
         )
-        known = [s.skipped_frames for s in scenes if getattr(s, "skipped_frames", None) is not None]
+        known = [s.skipped_frames for s in scenes if s.skipped_frames is not None]
         summary.skipped_frames = sum(known) if known else None
         return summary
     finally:

@@ -161,19 +161,13 @@ def _base_record(scene: Scene, frame: Frame, camera: Camera, label_long_side: in
         T_ego_cam=camera.T_ego_cam,
         T_world_ego=camera.T_world_ego,
         distortion=camera.distortion,
-        frame_T_world_ego=_frame_pose(frame),
+        frame_T_world_ego=frame.T_world_ego,
     )
     width, height = label_size(camera.width, camera.height, label_long_side)
     with np.errstate(invalid="ignore", over="ignore"):  # a non-finite placeholder K stays non-finite
         K_label = scale_K(camera.K, camera.width, camera.height, width, height)
     label = LabelGeometry(label_width=width, label_height=height, K_label=K_label)
     return ImageRecord(identity=identity, geometry=geometry, label_geometry=label)
-
-
-def _frame_pose(frame: Frame) -> Any:
-    """The frame's keyframe (LiDAR) ego pose."""
-    pose = getattr(frame, "T_world_ego", None)
-    return pose if pose is not None else frame.meta.get("T_world_ego")
 
 
 def align_depth(
