@@ -1,6 +1,6 @@
 """Label-quality filter: metrics, threshold rules and failure-pattern attribution.
 
-Public: :func:`judge` (called by :func:`labelgen.pipeline.label_image` for every labelled image).
+Public: :func:`judge` (metrics and verdict of one image from its arrays, as the pipeline and the re-judging compute them; for tests and notebooks).
 
 Submodules: :mod:`labelgen.filters.metrics` (metric definitions), :mod:`labelgen.filters.rules`
 (the rule table, pattern mapping, evaluation), ``defaults.toml`` (packaged
