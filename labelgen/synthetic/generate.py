@@ -1,6 +1,6 @@
 """Generate a synthetic driving dataset in the nuScenes layout, with its ground truth.
 
-Public: :func:`generate_world`, :class:`WorldInfo`.
+Public: :func:`generate_world`, :func:`world_parameters`, :func:`existing_world_parameters`, :class:`WorldInfo`.
 
 Output (``OUT/world/``): ``v1.0-mini/*.json``, ``samples/``, ``sweeps/``, ``maps/`` as nuScenes,
 plus ``truth/``: ``<image stem>.npz`` (``depth``: float32 camera z-depth in metres, 0 = sky; and
@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,7 +43,7 @@ from labelgen.synthetic.render import encode_jpeg, render_camera
 from labelgen.synthetic.rig import CAMERA_CHANNELS, LIDAR_CHANNEL, make_cameras, make_lidar
 from labelgen.synthetic.writer import NuScenesWriter, token, write_npz
 
-__all__ = ["generate_world", "WorldInfo"]
+__all__ = ["generate_world", "world_parameters", "existing_world_parameters", "WorldInfo"]
 
 KEYFRAME_INTERVAL_US = 500_000
 BASE_TIMESTAMP_US = 1_704_110_400_000_000  # 2024-01-01 12:00:00 UTC
@@ -86,6 +87,53 @@ def encode_mask_png(mask: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+def world_parameters(
+    scenes: int = 2,
+    samples: int = 4,
+    seed: int = 0,
+    width: int = 480,
+    height: int = 270,
+    inject: bool = True,
+    inject_share: float = 0.3,
+    sweeps_between: int = 4,
+    jpeg_quality: int = 95,
+    ego_body: bool | None = None,
+    collapse_share: float = 0.05,
+) -> dict:
+    """The generator's arguments as ``truth/world.json`` records them (``seed`` and ``parameters``):
+    equal parameters, the same world bytes (arguments as :func:`generate_world`)."""
+    return {
+        "seed": int(seed),
+        "parameters": {
+            "scenes": int(scenes),
+            "samples": int(samples),
+            "width": int(width),
+            "height": int(height),
+            "inject": bool(inject),
+            "inject_share": float(inject_share),
+            "sweeps_between": int(sweeps_between),
+            "jpeg_quality": int(jpeg_quality),
+            "ego_body": bool(inject if ego_body is None else ego_body),
+            "collapse_share": float(collapse_share),
+            "keyframe_interval_us": KEYFRAME_INTERVAL_US,
+            "version": VERSION,
+        },
+    }
+
+
+def existing_world_parameters(out_dir: str | Path) -> dict | None:
+    """``seed`` and ``parameters`` of the world this generator wrote under ``out_dir/world`` (as
+    :func:`world_parameters` gives them), or ``None`` when there is none or it was not written by the
+    generator (no readable ``truth/world.json``)."""
+    try:
+        recorded = json.loads((Path(out_dir) / "world" / "truth" / "world.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(recorded, dict) or recorded.get("generator") != "labelgen.synthetic":
+        return None
+    return {"seed": recorded.get("seed"), "parameters": recorded.get("parameters")}
+
+
 def generate_world(
     out_dir: str | Path,
     scenes: int = 2,
@@ -99,6 +147,7 @@ def generate_world(
     jpeg_quality: int = 95,
     ego_body: bool | None = None,
     collapse_share: float = 0.05,
+    progress: bool = False,
 ) -> WorldInfo:
     """Write a synthetic nuScenes-layout dataset with ground truth under ``out_dir/world``.
 
@@ -107,9 +156,13 @@ def generate_world(
     ``inject``, a share ``inject_share`` of the images gets one failure pattern (a)-(e) each, and a
     share ``collapse_share`` of the remaining images far-depth model outliers (pattern ``collapse``);
     ``ego_body`` (default: ``inject``) puts the ego vehicle's body into ``CAM_BACK``
-    (:mod:`labelgen.synthetic.egobody`). Same arguments give the same bytes. An existing ``out_dir/world`` written by this function is
-    replaced; any other existing folder there is an error.
+    (:mod:`labelgen.synthetic.egobody`). Same arguments give the same bytes (they are recorded in
+    ``truth/world.json``, see :func:`world_parameters`). An existing ``out_dir/world`` written by this
+    function is replaced; any other existing folder there is an error. ``progress``: a tqdm bar on
+    stderr over the images as they are rendered, with an ETA.
     """
+    from tqdm import tqdm
+
     t_start = time.perf_counter()
     if scenes < 1 or samples < 1:
         raise ValueError(f"need at least one scene and one sample per scene, got scenes={scenes}, samples={samples}")
@@ -138,27 +191,34 @@ def generate_world(
         writer.sensor(ch, "camera")
     world_json: dict = {
         "generator": "labelgen.synthetic",
-        "seed": int(seed),
-        "parameters": {
-            "scenes": scenes,
-            "samples": samples,
-            "width": width,
-            "height": height,
-            "inject": inject,
-            "inject_share": inject_share,
-            "sweeps_between": sweeps_between,
-            "jpeg_quality": jpeg_quality,
-            "ego_body": with_body,
-            "collapse_share": collapse_share,
-            "keyframe_interval_us": KEYFRAME_INTERVAL_US,
-            "version": VERSION,
-        },
+        **world_parameters(
+            scenes,
+            samples,
+            seed,
+            width,
+            height,
+            inject,
+            inject_share,
+            sweeps_between,
+            jpeg_quality,
+            with_body,
+            collapse_share,
+        ),
         "scenes": [],
     }
     injections: list[dict] = []
     log_tokens = []
     n_images = n_sweeps = 0
+    # Rendering the camera images is most of the time (LiDAR casting the rest), so the bar counts them.
+    bar = tqdm(
+        total=scenes * samples * len(CAMERA_CHANNELS),
+        desc="world",
+        unit="image",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
     for s in range(scenes):
+        bar.set_postfix_str(f"scene {s + 1}/{scenes}")
         info = _generate_scene(
             writer,
             s,
@@ -172,11 +232,13 @@ def generate_world(
             injections,
             with_body,
             n_collapse[s],
+            lambda: bar.update(1),
         )
         world_json["scenes"].append(info)
         log_tokens.append(info["log_token"])
         n_images += samples * len(CAMERA_CHANNELS)
         n_sweeps += info["lidar_sweeps"]
+    bar.close()
     writer.map_mask(log_tokens)
     writer.finish()
     truth = tmp / "truth"
@@ -210,7 +272,9 @@ def _generate_scene(
     injections: list[dict],
     with_body: bool = False,
     n_collapse: int = 0,
+    image_rendered: Callable[[], object] | None = None,
 ) -> dict:
+    """Write one scene; ``image_rendered()`` is called once per camera image, when it is first rendered."""
     name = f"synth-{s:04d}"
     rng = _seq(seed, s, 1)
     scene_seed = int(np.random.SeedSequence([int(seed), s]).generate_state(1)[0])
@@ -445,12 +509,16 @@ def _generate_scene(
 
     # The world is final from here on: renders are cached and reused when the images are written.
     renders: dict[tuple[int, int], object] = {}
+    counted: set[tuple[int, int]] = set()
 
     def rendered(k: int, ci: int):
         if (k, ci) not in renders:
             t_us = cam_us[k][ci]
             T_rc = T_road_ego(t_us) @ cams[ci].T_ego_cam
             renders[(k, ci)] = render_camera(world, cams[ci], T_rc, tsec(t_us), _seq(seed, s, 3, k, ci), body_on(ci))
+            if image_rendered is not None and (k, ci) not in counted:
+                counted.add((k, ci))
+                image_rendered()
         return renders[(k, ci)]
 
     judged_side: dict[tuple[int, str, str], tuple] = {}
