@@ -21,7 +21,7 @@ from labelgen.manifests.codec import CODECS
 
 EPILOG_BUILD = """\b
 Examples:
-  labelgen build --dataset nuscenes --root /data/nuscenes --version v1.0-mini \\
+  labelgen build --dataset nuscenes --root /data/nuscenes --dataset-version v1.0-mini \\
       --model /models/depth.onnx --out /labels/nuscenes-mini --workers 2
   labelgen build --dataset kitti --root /data/kitti_raw --model torchscript:/models/depth.pt --out out/kitti
   labelgen build --dataset nuscenes --out /labels/nuscenes-mini --config calibrated.toml --refilter
@@ -43,19 +43,44 @@ class _Workers(click.ParamType):
     name = "N|auto"
 
     def convert(self, value, param, ctx):
-        if isinstance(value, int):
-            return value
-        if str(value).strip().lower() == "auto":
-            import os
-
-            return max(1, os.cpu_count() or 1)
+        if isinstance(value, str) and value.strip().lower() == "auto":
+            return _cpu_cores()
         try:
-            n = int(str(value))
+            n = int(str(value).strip())
         except ValueError:
-            n = 0
+            self.fail(f"{value!r} is not a number of workers: give a whole number >= 1, or auto", param, ctx)
         if n < 1:
-            self.fail(f"{value!r} is not a number of workers >= 1 (or auto)", param, ctx)
+            self.fail(
+                f"{value!r}: at least 1 worker is needed (or auto: one per CPU core, {_cpu_cores()} here)", param, ctx
+            )
         return n
+
+
+def _cpu_cores() -> int:
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - macOS / Windows
+        return max(1, os.cpu_count() or 1)
+
+
+DEVICES = ("auto", "cpu", "cuda", "cuda:N")
+
+
+class _Device(click.ParamType):
+    """What the depth backends accept: auto, cpu, cuda or cuda:N (N: the GPU index)."""
+
+    name = "auto|cpu|cuda[:N]"
+
+    def convert(self, value, param, ctx):
+        device = str(value).strip().lower()
+        if device in ("auto", "cpu", "cuda"):
+            return device
+        kind, _, index = device.partition(":")
+        if kind == "cuda" and index.isdigit():
+            return f"cuda:{int(index)}"
+        self.fail(f"{value!r} is not a device; choose one of {', '.join(DEVICES)} (e.g. cuda:1)", param, ctx)
 
 
 class _Part(click.ParamType):
@@ -75,6 +100,7 @@ class _Part(click.ParamType):
 
 WORKERS = _Workers()
 PART = _Part()
+DEVICE = _Device()
 
 
 def _parse_options(pairs: tuple[str, ...]) -> dict:
@@ -92,11 +118,33 @@ def _parse_options(pairs: tuple[str, ...]) -> dict:
     return opts
 
 
+def _deprecated_version(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    if value is not None:
+        click.echo(
+            "labelgen: warning: `build --version` is deprecated (it names the dataset's version, not labelgen's); "
+            "use --dataset-version",
+            err=True,
+        )
+    return value
+
+
 @cli.command(epilog=EPILOG_BUILD)
 @click.option("--dataset", default=None, help="Dataset adapter (see `labelgen datasets`; not needed with --refilter).")
 @click.option("--root", type=click.Path(file_okay=False), help="Dataset root folder (not needed with --refilter).")
 @click.option(
-    "--version", "version", default=None, help="Dataset version/table folder (nuScenes: v1.0-mini, v1.0-trainval)."
+    "--dataset-version",
+    "version",
+    default=None,
+    metavar="NAME",
+    help="The dataset's version / table folder (nuScenes: v1.0-mini, v1.0-trainval). Formerly --version.",
+)
+@click.option(
+    "--version",
+    "old_version",
+    default=None,
+    hidden=True,
+    callback=_deprecated_version,
+    help="Deprecated spelling of --dataset-version (kept so old command lines still work).",
 )
 @click.option("--split", default=None, help="Dataset split, where the adapter has splits.")
 @click.option(
@@ -108,7 +156,14 @@ def _parse_options(pairs: tuple[str, ...]) -> dict:
     type=click.Path(dir_okay=False),
     help="Model spec TOML (default: next to the weights).",
 )
-@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
+@click.option(
+    "--device",
+    type=DEVICE,
+    default="auto",
+    show_default=True,
+    help="Where the depth model runs: auto (a CUDA GPU when the backend has one, else the CPU), cpu, cuda, "
+    "or cuda:N (GPU number N).",
+)
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder (shards/, manifest.json).")
 @click.option(
     "--config", "config_path", default=None, type=click.Path(dir_okay=False), help="Config TOML overriding defaults."
@@ -134,16 +189,24 @@ def _parse_options(pairs: tuple[str, ...]) -> dict:
 )
 @click.option("--embed-images", is_flag=True, help="Store the encoded images in the shards (`image` column).")
 @click.option("--option", "options", multiple=True, help="Adapter option KEY=VALUE (e.g. stride=5).")
-@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option(
+    "--executor",
+    type=click.Choice(["local", "ray"]),
+    default="local",
+    show_default=True,
+    help="Where scenes run: local (worker processes on this machine, see --workers) or ray (tasks on a Ray "
+    "cluster; needs labelgen[ray], see --address).",
+)
 @click.option("--address", default=None, help="Ray cluster address (with --executor ray).")
 @click.option(
     "--refilter", is_flag=True, help="Re-apply filter thresholds to existing shards without running the model."
 )
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--quiet", is_flag=True, help="No progress bars (stderr).")
 def build(
     dataset,
     root,
     version,
+    old_version,
     split,
     model,
     model_spec,
@@ -164,6 +227,14 @@ def build(
 ) -> None:
     """Build depth labels for a dataset into OUT (resumable)."""
     from labelgen.config import load_config
+
+    if old_version is not None:
+        if version is not None and version != old_version:
+            raise click.UsageError(
+                f"--dataset-version {version!r} and its old spelling --version {old_version!r} disagree; "
+                "give --dataset-version only"
+            )
+        version = old_version
 
     cfg = load_config(config_path)
     if embed_images:
@@ -293,20 +364,42 @@ def upgrade(out, depth_codec) -> None:
 
 
 @cli.command()
-@click.option("--out", default="labelgen-demo", show_default=True, type=click.Path(file_okay=False))
+@click.option(
+    "--out",
+    default="labelgen-demo",
+    show_default=True,
+    type=click.Path(file_okay=False),
+    help="Folder for OUT/world and OUT/labels; an existing demo with the same world parameters is resumed.",
+)
 @click.option(
     "--scenes", "n_scenes", type=click.IntRange(min=1), default=2, show_default=True, help="Synthetic scenes."
 )
 @click.option("--samples", type=click.IntRange(min=1), default=4, show_default=True, help="2 Hz samples per scene.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--workers", type=WORKERS, default="1", show_default=True, help="Scenes in parallel (>= 1 or auto).")
-@click.option("--no-inject", is_flag=True, help="No injected failure patterns.")
-@click.option("--quiet", is_flag=True)
-def demo(out, n_scenes, samples, seed, workers, no_inject, quiet) -> None:
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="Random seed of the world (same seed, same bytes)."
+)
+@click.option(
+    "--workers",
+    type=WORKERS,
+    default="1",
+    show_default=True,
+    help="Scenes labelled in parallel (processes): a number >= 1, or auto (one per CPU core).",
+)
+@click.option("--no-inject", is_flag=True, help="No injected failure patterns (a clean world).")
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Regenerate OUT/world and rebuild OUT/labels when they differ from (or match) what is asked.",
+)
+@click.option("--quiet", is_flag=True, help="No progress bars and no world line (stderr / stdout).")
+def demo(out, n_scenes, samples, seed, workers, no_inject, overwrite, quiet) -> None:
     """Generate a small synthetic world (known truth) and build its labels with the sim model.
 
     \b
     Writes OUT/world (a nuScenes-layout dataset + truth) and OUT/labels (shards, manifest).
+    Run again on the same OUT with the same world options, it reuses the world and resumes the
+    build (finished scenes are skipped); other options need --overwrite. It never deletes files
+    it did not write.
     Example: labelgen demo --out /tmp/demo && labelgen audit /tmp/demo/labels
     """
     import time
@@ -317,10 +410,16 @@ def demo(out, n_scenes, samples, seed, workers, no_inject, quiet) -> None:
 
     t0 = time.perf_counter()
     out = Path(out)
-    info = generate_world(out, scenes=n_scenes, samples=samples, seed=seed, inject=not no_inject)
-    world = Path(info.root)
-    if not quiet:
-        click.echo(f"world: {world} ({n_scenes} scenes x {samples} samples, {time.perf_counter() - t0:.1f} s)")
+    world_args = {"scenes": n_scenes, "samples": samples, "seed": seed, "inject": not no_inject}
+    reuse = _demo_world_reusable(out, world_args, overwrite)
+    if reuse:
+        world = out / "world"
+        if not quiet:
+            click.echo(f"world: {world} (reused: same parameters; {n_scenes} scenes x {samples} samples)")
+    else:
+        world = Path(generate_world(out, **world_args, progress=not quiet).root)
+        if not quiet:
+            click.echo(f"world: {world} ({n_scenes} scenes x {samples} samples, {time.perf_counter() - t0:.1f} s)")
     req = BuildRequest(
         dataset="nuscenes",
         root=str(world),
@@ -329,10 +428,66 @@ def demo(out, n_scenes, samples, seed, workers, no_inject, quiet) -> None:
         config=load_config(None),
         version="v1.0-mini",
         workers=workers,
+        overwrite=overwrite,
     )
     summary = _run(req, "local", None, quiet)
     click.echo(f"shards: {out / 'labels' / 'shards'}")
     _report(summary)
+
+
+# What `labelgen demo` writes into OUT (world.partial: a world being generated, or left by a killed run).
+_DEMO_ENTRIES = ("world", "labels", "world.partial")
+# Entries of which one marks a folder as a labelgen build.
+_BUILD_MARKS = ("records", "manifest.json", "shards", "config.toml")
+
+
+def _demo_world_reusable(out: Path, world_args: dict, overwrite: bool) -> bool:
+    """Whether OUT/world is the world ``world_args`` asks for (then it is reused, and the build
+    resumes). Raises :class:`BuildFolderError` when OUT holds anything labelgen did not write, or
+    (without ``overwrite``) a world of other parameters."""
+    from labelgen.errors import BuildFolderError
+    from labelgen.synthetic.generate import existing_world_parameters, world_parameters
+
+    if not out.is_dir():
+        return False
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in _DEMO_ENTRIES)
+    if foreign:
+        raise BuildFolderError(
+            f"{out}: not a labelgen demo folder (it holds {_names(foreign)}); labelgen demo writes only "
+            "OUT/world and OUT/labels and never deletes what it did not write: choose a new or empty --out"
+        )
+    labels = out / "labels"
+    if labels.is_dir() and any(labels.iterdir()) and not any((labels / m).exists() for m in _BUILD_MARKS):
+        raise BuildFolderError(
+            f"{labels}: not a labelgen build folder (it holds {_names(sorted(p.name for p in labels.iterdir()))}); "
+            "choose a new or empty --out"
+        )
+    world = out / "world"
+    if not world.exists():
+        return False
+    existing = existing_world_parameters(out)
+    if existing is None:
+        raise BuildFolderError(
+            f"{world}: not a world written by labelgen's generator (no readable truth/world.json); "
+            "choose a new or empty --out"
+        )
+    wanted = world_parameters(**world_args)
+    if existing == wanted:
+        return not overwrite
+    if overwrite:
+        return False
+    old = {"seed": existing.get("seed"), **(existing.get("parameters") or {})}
+    new = {"seed": wanted["seed"], **wanted["parameters"]}
+    diff = [f"{k} {old.get(k)!r}, not {v!r}" for k, v in new.items() if old.get(k) != v]
+    raise BuildFolderError(
+        f"{world}: holds a synthetic world of other parameters ({'; '.join(diff)}); run with --overwrite to "
+        "regenerate it and rebuild OUT/labels, or choose another --out"
+    )
+
+
+def _names(names: list[str], at_most: int = 5) -> str:
+    shown = ", ".join(names[:at_most])
+    return shown + (f" and {len(names) - at_most} more" if len(names) > at_most else "")
 
 
 @cli.command()
