@@ -26,10 +26,13 @@ __all__ = [
     "load_manifest",
     "verdicts_fingerprint",
     "stale_audit_note",
+    "write_verdicts_state",
     "MANIFEST_NAME",
+    "VERDICTS_STATE_NAME",
 ]
 
 MANIFEST_NAME = "manifest.json"
+VERDICTS_STATE_NAME = "verdicts_state.js"  # under OUT/audit: the current verdicts, read by the report page
 
 
 def build_manifest(out: Path, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -142,6 +145,19 @@ def write_manifest(out: Path, manifest: dict[str, Any]) -> Path:
     """Write ``OUT/manifest.json`` atomically (temporary, fsync, rename)."""
     path = Path(out) / MANIFEST_NAME
     atomic_write_bytes(path, (json.dumps(manifest, indent=2, sort_keys=False) + "\n").encode(), fault="manifest")
+    if (Path(out) / "audit").is_dir():  # an audit report exists: tell its page which verdicts are current
+        write_verdicts_state(out, manifest)
+    return path
+
+
+def write_verdicts_state(out: Path, manifest: dict[str, Any]) -> Path:
+    """Write ``OUT/audit/verdicts_state.js``: the current verdicts' fingerprint and totals as a
+    script the audit page loads with ``<script src>`` (works from ``file://``, where a page may not
+    fetch local files), so a report opened after a re-judge shows that it is stale."""
+    state = {"verdicts_fingerprint": verdicts_fingerprint(manifest), "totals": manifest.get("totals") or {}}
+    text = f"window.labelgenVerdicts = {json.dumps(state, sort_keys=True)};\n"
+    path = Path(out) / "audit" / VERDICTS_STATE_NAME
+    atomic_write_bytes(path, text.encode())
     return path
 
 
