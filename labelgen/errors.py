@@ -1,7 +1,7 @@
 """The error base class of labelgen (a leaf module: nothing of labelgen is imported here).
 
 Public: :class:`LabelgenError`, :class:`ConfigError`, :class:`BuildFolderError`,
-:class:`StorageError`, :func:`os_error_message`.
+:class:`StorageError`, :class:`MissingExtraError`, :func:`os_error_message`, :func:`require_extra`.
 
 Every user-facing error derives from :class:`LabelgenError`; its message is one line that names
 the file or key at fault and the fix. The command line catches exactly this class (and
@@ -18,9 +18,20 @@ Each part of labelgen has its own subclass, which also keeps the builtin base it
 from __future__ import annotations
 
 import errno as _errno
+import importlib
 import os
+from types import ModuleType
 
-__all__ = ["CodecError", "DatasetError", "LabelgenError", "BuildFolderError", "StorageError", "os_error_message"]
+__all__ = [
+    "CodecError",
+    "DatasetError",
+    "LabelgenError",
+    "BuildFolderError",
+    "MissingExtraError",
+    "StorageError",
+    "os_error_message",
+    "require_extra",
+]
 
 
 class LabelgenError(Exception):
@@ -107,3 +118,25 @@ class DatasetError(LabelgenError, RuntimeError):
     """A dataset file is missing or malformed, or an adapter option is wrong; the message names the
     file (or option) and the fix. A :class:`LabelgenError` (one line for the command line), still a
     ``RuntimeError`` for callers that catch that. Re-exported by :mod:`labelgen.adapters`."""
+
+
+class MissingExtraError(LabelgenError, ImportError):
+    """An optional package that a feature needs is not installed; the message names the package, the
+    feature and the extra that installs it (``pip install 'labelgen[torch]'``). An ``ImportError``
+    too, so ``except ImportError`` callers keep working."""
+
+
+def require_extra(module: str, extra: str, feature: str) -> ModuleType:
+    """Import ``module`` (an optional dependency) or raise :class:`MissingExtraError` naming ``extra``.
+
+    Example: ``torch = require_extra("torch", "torch", "the TorchScript backend")`` raises
+    ``the TorchScript backend needs torch, which is not installed (No module named 'torch');
+    install it with: pip install 'labelgen[torch]'`` when torch is absent.
+    """
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        package = module.partition(".")[0]
+        raise MissingExtraError(
+            f"{feature} needs {package}, which is not installed ({e}); install it with: pip install 'labelgen[{extra}]'"
+        ) from e
