@@ -78,8 +78,15 @@ from typing import Any
 
 import cv2
 import numpy as np
-import torch
-from torch.utils.data import Dataset
+
+from labelgen.errors import require_extra
+
+try:
+    import torch
+    from torch.utils.data import Dataset
+except ImportError:  # without torch: a MissingExtraError naming labelgen[torch]
+    require_extra("torch", "torch", "labelgen.torch (the PyTorch datasets of a build)")
+    raise
 
 from labelgen.geometry import inv_T, pixel_rays
 from labelgen.reader import LabelSet, ReaderError, geometry_finite, row_K_label, row_label_size
