@@ -66,7 +66,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register, resolve_inside
+from labelgen.adapters import Adapter, DatasetError, IdentityDigest, Licence, option, register, resolve_inside
 from labelgen.adapters import validate as check
 from labelgen.adapters.sampling import rate_option, select_by_rate, stride_option
 from labelgen.geometry import inv_T, make_T, transform_points
@@ -223,6 +223,12 @@ class DdadAdapter(Adapter):
     needs: ClassVar[str] = (
         "root with ddad.json or scene_dataset_v*.json, and per scene <scene>/scene_*.json, calibration/*.json, "
         "point_cloud/LIDAR/*.npz, rgb/CAMERA_0X/*"
+    )
+    licence: ClassVar[Licence] = Licence(
+        name="CC BY-NC-SA 4.0",
+        hf_id="cc-by-nc-sa-4.0",
+        url="https://github.com/TRI-ML/DDAD#license",
+        data="DDAD (Dense Depth for Autonomous Driving, Toyota Research Institute)",
     )
 
     @dataclass(frozen=True)

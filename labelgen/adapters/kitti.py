@@ -71,7 +71,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register
+from labelgen.adapters import Adapter, DatasetError, IdentityDigest, Licence, option, register
 from labelgen.adapters import validate as check
 from labelgen.adapters.sampling import rate_option, select_by_rate, stride_option
 from labelgen.adapters.validate import GeometryError
@@ -416,6 +416,13 @@ class KittiAdapter(Adapter):
     needs: ClassVar[str] = (
         "root with <date>/calib_{cam_to_cam,velo_to_cam,imu_to_velo}.txt and "
         "<date>/<date>_drive_<n>_sync/{image_02,image_03,velodyne_points,oxts}/{data/,timestamps.txt}"
+    )
+    # The raw data page: "licensed under the Creative Commons Attribution-NonCommercial-ShareAlike 3.0 License".
+    licence: ClassVar[Licence] = Licence(
+        name="CC BY-NC-SA 3.0",
+        hf_id="cc-by-nc-sa-3.0",
+        url="https://www.cvlibs.net/datasets/kitti/raw_data.php",
+        data="KITTI raw data (Karlsruhe Institute of Technology and Toyota Technological Institute at Chicago)",
     )
 
     @dataclass(frozen=True)

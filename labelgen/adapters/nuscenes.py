@@ -61,7 +61,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register, resolve_inside
+from labelgen.adapters import Adapter, DatasetError, IdentityDigest, Licence, option, register, resolve_inside
 from labelgen.adapters import validate as check
 from labelgen.adapters.sampling import keeps_all, rate_option, select_by_rate
 from labelgen.geometry import make_T, transform_points
@@ -128,6 +128,12 @@ class NuScenesAdapter(Adapter):
     name: ClassVar[str] = "nuscenes"
     description: ClassVar[str] = "nuScenes v1.0 (JSON tables): 2 Hz keyframes, 6 cameras 1600x900, LIDAR_TOP 20 Hz"
     needs: ClassVar[str] = "root with v1.0-<version>/*.json tables and the samples/ (and sweeps/ for sweeps>0) folders"
+    licence: ClassVar[Licence] = Licence(
+        name="CC BY-NC-SA 4.0",
+        hf_id="cc-by-nc-sa-4.0",
+        url="https://www.nuscenes.org/terms-of-use",
+        data="nuScenes (Motional)",
+    )
 
     @dataclass(frozen=True)
     class Options:

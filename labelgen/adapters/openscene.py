@@ -79,6 +79,7 @@ from labelgen.adapters import (
     Adapter,
     DatasetError,
     IdentityDigest,
+    Licence,
     cache_dir,
     option,
     register,
@@ -201,6 +202,14 @@ class OpenSceneAdapter(Adapter):
     description: ClassVar[str] = "OpenScene v1.1 / NAVSIM (nuPlan): 2 Hz log pickles, 8 cameras, merged LiDAR (PCD)"
     needs: ClassVar[str] = (
         "openscene-v1.1 root with meta_datas/<split>/*.pkl (or navsim_logs/<split>) and sensor_blobs/<split>/"
+    )
+    # OpenScene redistributes nuPlan's sensor data and logs, which stay under nuPlan's own terms.
+    licence: ClassVar[Licence] = Licence(
+        name="nuPlan Dataset License",
+        hf_id="other",
+        url="https://motional-nuplan.s3-ap-northeast-1.amazonaws.com/LICENSE",
+        data="nuPlan (Motional), as redistributed by OpenScene / NAVSIM",
+        terms="nuplan-dataset-license",
     )
 
     @dataclass(frozen=True)

@@ -65,7 +65,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from labelgen.adapters import Adapter, DatasetError, IdentityDigest, option, register, resolve_inside
+from labelgen.adapters import Adapter, DatasetError, IdentityDigest, Licence, option, register, resolve_inside
 from labelgen.adapters import validate as check
 from labelgen.adapters.sampling import rate_option, select_by_rate, stride_option
 from labelgen.geometry import distort_normalized, project_points
@@ -460,6 +460,13 @@ class WaymoAdapter(Adapter):
     needs = (
         "ROOT (or ROOT/<split>) with camera_image/, camera_calibration/, lidar/, lidar_calibration/, "
         "lidar_pose/, vehicle_pose/ each holding <segment>.parquet"
+    )
+    licence = Licence(
+        name="Waymo Dataset License Agreement for Non-Commercial Use",
+        hf_id="other",
+        url="https://waymo.com/open/terms/",
+        data="Waymo Open Dataset (Waymo LLC)",
+        terms="waymo-open-dataset-license",
     )
 
     @dataclass(frozen=True)
