@@ -1,7 +1,8 @@
 """The ``labelgen`` command line.
 
-Commands: ``build``, ``upgrade``, ``demo``, ``datasets`` (and ``audit``, ``verify``, ``inspect``
-from :mod:`labelgen.audit.cli`, ``calibrate`` from :mod:`labelgen.filters.cli`).
+Commands: ``build``, ``manifest``, ``clean``, ``upgrade``, ``demo``, ``datasets`` (and ``audit``,
+``verify``, ``inspect``, ``ls`` from :mod:`labelgen.audit.cli`, ``calibrate`` from
+:mod:`labelgen.filters.cli`).
 
 Errors: a :class:`labelgen.errors.LabelgenError` or an ``OSError`` raised by any command is printed
 as ``labelgen: error: <message>`` with exit status 2 (:mod:`labelgen.cli_errors`); anything else is
@@ -351,7 +352,7 @@ def clean(out) -> None:
     help="Also re-encode the dense depth labels in this codec (output.depth_codec; no model run).",
 )
 def upgrade(out, depth_codec) -> None:
-    """Convert a build folder written by an older labelgen to the current schema (no model run),
+    """Convert the build folder OUT written by an older labelgen to the current schema (no model run),
     and with --depth-codec transcode its dense depth labels.
 
     \b
@@ -510,12 +511,13 @@ def datasets() -> None:
             click.echo(f"{'':10s} --option {opt}=...  [{type_str}; default {json.dumps(default)}] {help_text}")
 
 
-from labelgen.audit.cli import audit, inspect_cmd, verify  # noqa: E402 - commands of labelgen.audit
+from labelgen.audit.cli import audit, inspect_cmd, ls, verify  # noqa: E402 - commands of labelgen.audit
 from labelgen.filters.cli import calibrate  # noqa: E402 - command of labelgen.filters
 
 cli.add_command(audit)
 cli.add_command(verify)
 cli.add_command(inspect_cmd)
+cli.add_command(ls)
 cli.add_command(calibrate)
 
 

@@ -1,6 +1,6 @@
-"""Click commands ``audit``, ``verify`` and ``inspect`` (registered on ``labelgen.cli.cli``).
+"""Click commands ``audit``, ``verify``, ``inspect`` and ``ls`` (registered on ``labelgen.cli.cli``).
 
-Public: :data:`audit`, :data:`verify`, :data:`inspect_cmd` (click commands).
+Public: :data:`audit`, :data:`verify`, :data:`inspect_cmd`, :data:`ls` (click commands).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import click
 
 from labelgen.cli_errors import LabelgenCommand
 
-__all__ = ["audit", "verify", "inspect_cmd"]
+__all__ = ["audit", "verify", "inspect_cmd", "ls"]
 
 
 @click.command(
@@ -36,7 +36,7 @@ Examples:
 )
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def audit(out: str, examples: int, by: str, quiet: bool) -> None:
-    """Write a failure-pattern report to OUT/audit/index.html and print a summary."""
+    """Write a failure-pattern report to OUT/audit/index.html and print a summary (OUT: a build folder)."""
     from labelgen.audit.report import run_audit
 
     result = run_audit(Path(out), examples=examples, by=by, progress=not quiet)
@@ -53,7 +53,7 @@ Example:
 @click.argument("out", type=click.Path(file_okay=False, exists=True))
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def verify(out: str, quiet: bool) -> None:
-    """Check every shard and verdict table against the manifest and the scene records.
+    """Check every shard and verdict table of the build folder OUT against its manifest and scene records.
 
     Re-hashes every file (size, sha256), reads every data page, checks rows, schema, depth blobs,
     geometry, verdict keys against the shard's, stale verdicts, and everything the manifest claims
@@ -75,13 +75,14 @@ def verify(out: str, quiet: bool) -> None:
     cls=LabelgenCommand,
     epilog="""\b
 Examples:
+  labelgen inspect /labels/mini                   # list the scenes
   labelgen inspect /labels/mini --scene scene-0061 --frame 3 --camera CAM_FRONT --save /tmp/look
   labelgen inspect /labels/mini --scene scene-0061 --frame 3 --ply /tmp/frame3.ply [--all] [--view]
   labelgen inspect /labels/mini --scene scene-0061 --verdict rejected --save /tmp/look
 """,
 )
 @click.argument("out", type=click.Path(file_okay=False, exists=True))
-@click.option("--scene", required=True, help="Scene id (as in the shard rows).")
+@click.option("--scene", default=None, help="Scene id (as in the shard rows; without it the scenes are listed).")
 @click.option("--frame", type=int, default=None, help="Frame index (default: the scene's first frame).")
 @click.option("--camera", default=None, help="Camera name (default: every camera of the frame).")
 @click.option(
@@ -125,8 +126,33 @@ def inspect_cmd(
     view: bool,
     quiet: bool,
 ) -> None:
-    """Print a row's metadata and current verdict, write its overlays, export the frame as a point cloud."""
+    """Print a row's metadata and current verdict, write its overlays, export the frame as a point cloud.
+
+    OUT is a build folder; without --scene, its scenes are listed (as `labelgen ls OUT`).
+    """
     from labelgen.audit import inspect as ins
+
+    if scene is None:
+        given = [
+            name
+            for name, value in (
+                ("--frame", frame),
+                ("--camera", camera),
+                ("--verdict", verdict),
+                ("--save", save),
+                ("--ply", ply),
+                ("--view", view or None),
+                ("--all", include_rejected or None),
+            )
+            if value is not None
+        ]
+        if given:
+            raise click.UsageError(
+                f"{', '.join(given)} {'needs' if len(given) == 1 else 'need'} --scene "
+                f"(list the scenes with `labelgen inspect {out}` or `labelgen ls {out}`)"
+            )
+        _list_scenes(out, hint=f"inspect one with: labelgen inspect {out} --scene SCENE")
+        return
 
     labels = ins.open_scene(out, scene)
     path = labels.shard_file(scene)
@@ -160,3 +186,29 @@ def inspect_cmd(
             click.echo(ins.ply_summary(ply, pts, size, include_rejected))
         if view:
             ins.view_points(pts.xyz, pts.rgb, title=f"{scene} frame {frame}")
+
+
+def _list_scenes(out: str, hint: str | None = None) -> None:
+    from labelgen.audit.listing import format_scene_table, scene_counts
+
+    scenes = scene_counts(Path(out))
+    click.echo(format_scene_table(scenes))
+    if hint and scenes:
+        click.echo(hint)
+
+
+@click.command(
+    cls=LabelgenCommand,
+    epilog="""\b
+Example:
+  labelgen ls /labels/nuscenes-mini
+""",
+)
+@click.argument("out", type=click.Path(file_okay=False, exists=True))
+def ls(out: str) -> None:
+    """List the scenes of OUT: rows, accepted, rejected, errors.
+
+    One line per scene of the build folder OUT and a total line (a failed scene shows its error).
+    Read from the scene records (or the manifest): no shard is opened, so it is quick on any build.
+    """
+    _list_scenes(out)

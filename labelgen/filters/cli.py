@@ -47,7 +47,7 @@ Examples:
     help="Config file to write (default: OUT/calibrated.toml); written only when something is proposed.",
 )
 def calibrate(out: str, drops: tuple[str, ...], write: str | None) -> None:
-    """Propose filter thresholds from a build's own metric distribution (by percentile).
+    """Propose filter thresholds from the metric distribution of the build folder OUT (by percentile).
 
     \b
     Prints each rule's current threshold and how many images it rejects; with --drop also the
