@@ -19,6 +19,7 @@ import click
 from labelgen import __version__
 from labelgen.cli_errors import LabelgenGroup
 from labelgen.manifests.codec import CODECS
+from labelgen.storage import is_uri, join, location
 
 EPILOG_BUILD = """\b
 Examples:
@@ -99,6 +100,13 @@ class _Part(click.ParamType):
         return (i, n)
 
 
+class _Location(click.Path):
+    """A folder path, or an object-store URI (s3://bucket/prefix) passed through unchanged."""
+
+    def convert(self, value, param, ctx):
+        return value if is_uri(value) else super().convert(value, param, ctx)
+
+
 WORKERS = _Workers()
 PART = _Part()
 DEVICE = _Device()
@@ -131,7 +139,9 @@ def _deprecated_version(ctx: click.Context, param: click.Parameter, value: str |
 
 @cli.command(epilog=EPILOG_BUILD)
 @click.option("--dataset", default=None, help="Dataset adapter (see `labelgen datasets`; not needed with --refilter).")
-@click.option("--root", type=click.Path(file_okay=False), help="Dataset root folder (not needed with --refilter).")
+@click.option(
+    "--root", type=_Location(file_okay=False), help="Dataset root folder or s3:// URI (not needed with --refilter)."
+)
 @click.option(
     "--dataset-version",
     "version",
@@ -165,7 +175,9 @@ def _deprecated_version(ctx: click.Context, param: click.Parameter, value: str |
     help="Where the depth model runs: auto (a CUDA GPU when the backend has one, else the CPU), cpu, cuda, "
     "or cuda:N (GPU number N).",
 )
-@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder (shards/, manifest.json).")
+@click.option(
+    "--out", required=True, type=_Location(file_okay=False), help="Output folder or s3:// URI (shards/, manifest.json)."
+)
 @click.option(
     "--config", "config_path", default=None, type=click.Path(dir_okay=False), help="Config TOML overriding defaults."
 )
@@ -243,7 +255,7 @@ def build(
     if refilter:
         from labelgen.rejudge import refilter_build
 
-        click.echo(refilter_build(Path(out), cfg, show_progress=not quiet))
+        click.echo(refilter_build(location(out), cfg, show_progress=not quiet))
         return
     missing = [name for name, value in (("--dataset", dataset), ("--root", root), ("--model", model)) if not value]
     if missing:
@@ -292,7 +304,7 @@ def _report(summary) -> None:
     for note in getattr(summary, "notes", []):
         click.echo(f"labelgen: {note}")
     click.echo(f"labelgen: {summary.line()}")
-    click.echo(f"manifest: {Path(summary.out) / 'manifest.json'}")
+    click.echo(f"manifest: {join(location(summary.out), 'manifest.json')}")
     if not summary.ok:
         click.echo(
             "labelgen: some samples or scenes failed; their rows carry the error "
@@ -303,7 +315,7 @@ def _report(summary) -> None:
 
 
 @cli.command()
-@click.argument("out", type=click.Path(file_okay=False, exists=True))
+@click.argument("out", type=_Location(file_okay=False, exists=True))
 def manifest(out) -> None:
     """Write OUT/manifest.json from every scene record (e.g. after N partitioned jobs).
 
@@ -313,8 +325,8 @@ def manifest(out) -> None:
     """
     from labelgen.manifests.manifest import build_manifest, write_manifest
 
-    m = build_manifest(Path(out))
-    path = write_manifest(Path(out), m)
+    m = build_manifest(location(out))
+    path = write_manifest(location(out), m)
     t = m["totals"]
     click.echo(
         f"labelgen: {t['scenes']} scenes, {t['images']} images: {t['accepted']} accepted, {t['rejected']} rejected, "

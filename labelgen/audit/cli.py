@@ -11,8 +11,16 @@ from pathlib import Path
 import click
 
 from labelgen.cli_errors import LabelgenCommand
+from labelgen.storage import is_uri, location
 
 __all__ = ["audit", "verify", "inspect_cmd", "ls"]
+
+
+class _Location(click.Path):
+    """A folder path, or an object-store URI (s3://bucket/prefix) passed through unchanged."""
+
+    def convert(self, value, param, ctx):
+        return value if is_uri(value) else super().convert(value, param, ctx)
 
 
 @click.command(
@@ -23,7 +31,7 @@ Examples:
   labelgen audit /labels/nuscenes-mini --examples 6 --by scene
 """,
 )
-@click.argument("out", type=click.Path(file_okay=False, exists=True))
+@click.argument("out", type=_Location(file_okay=False, exists=True))
 @click.option(
     "--examples", type=click.IntRange(0, 100), default=3, show_default=True, help="Worst examples per pattern."
 )
@@ -50,7 +58,7 @@ Example:
   labelgen verify /labels/nuscenes-mini && echo intact
 """,
 )
-@click.argument("out", type=click.Path(file_okay=False, exists=True))
+@click.argument("out", type=_Location(file_okay=False, exists=True))
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def verify(out: str, quiet: bool) -> None:
     """Check every shard and verdict table of the build folder OUT against its manifest and scene records.
@@ -63,7 +71,7 @@ def verify(out: str, quiet: bool) -> None:
     """
     from labelgen.audit.verify import verify_build
 
-    report = verify_build(Path(out), progress=not quiet)
+    report = verify_build(location(out), progress=not quiet)
     for line in report.lines():
         click.echo(line, err=line.startswith(("PROBLEM", "warning")))
     if not report.ok:
