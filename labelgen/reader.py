@@ -39,12 +39,16 @@ one row group's column chunk at a time (cached), so listing or filtering rows ne
 bytes. A scene's verdict table (a few kilobytes) is read once, when the scene's rows are first
 needed, and aligned with its shard's rows on the key (cached).
 
-Selection (``rows(scene=..., dataset=..., split=..., accepted_only=True, cameras=[...], ...)``) is
-pushed down three times: the scene picks shard files from the manifest (other shards are not
-opened), label predicates are checked against the row-group min/max/null statistics the writer
-stores, and verdict predicates (``accepted``) against the scene's verdicts aligned to the row
-groups, so row groups that cannot match are not read at all; the rows of the surviving groups are
-then filtered exactly. :attr:`LabelSet.stats` counts row groups and bytes actually read.
+Selection (``rows(scene=..., dataset=..., split=..., accepted_only=True, cameras=[...], ...)``, and
+ranges and expressions: ``rows(where="abs_rel < 0.1 and camera == 'CAM_FRONT'")`` or
+``rows(where=pc.field("abs_rel") < 0.1)``; the string form is :mod:`labelgen.rowfilter`'s small
+language, never ``eval``) is pushed down three times: the scene picks shard files from the manifest
+(other shards are not opened), label predicates (equality, ranges, ``in``, ``and``/``or``/``not``)
+are checked against the row-group min/max/null statistics the writer stores, and verdict predicates
+(``accepted``) against the scene's verdicts aligned to the row groups, so row groups that cannot
+match are not read at all; the rows of the surviving groups are then filtered exactly. A keyword
+that names no column, or a float equality (``abs_rel=0.1``, which matches only bit-identical values),
+is an error naming the fix. :attr:`LabelSet.stats` counts row groups and bytes actually read.
 
 Geometry (docs/schema.md states the same): pixel ``(i, j)`` covers ``[i, i+1) x [j, j+1)``;
 :meth:`LabelSet.point_map` unprojects every pixel at its centre ``(i + 0.5, j + 0.5)`` with the
@@ -64,11 +68,10 @@ not provide it) fall back to ``T_world_ego`` of the frame's first camera row in 
 from __future__ import annotations
 
 import json
-import math
 import os
 import stat
 from collections import Counter, OrderedDict
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,6 +83,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from labelgen import rowfilter
 from labelgen.errors import LabelgenError
 from labelgen.geometry import SparseDepth, inv_T, unproject_depth
 from labelgen.manifests.codec import CodecError, CodecUnavailableError, decode_depth
@@ -91,6 +95,7 @@ from labelgen.manifests.schema import (
     READABLE_SCHEMA_VERSIONS,
     REQUIRED_COLUMNS,
     VERDICT_FIELDS,
+    shard_schema,
     verdict_schema,
 )
 from labelgen.manifests.shards import META_KEY, file_sha256, shard_name
@@ -118,11 +123,14 @@ __all__ = [
 SUPPORTED_SCHEMA_VERSIONS: tuple[int, ...] = READABLE_SCHEMA_VERSIONS
 POINT_FRAMES = ("camera", "ego", "world", "reference")
 _SCHEMA_COLUMNS = frozenset(COLUMNS)
-# Verdict columns a predicate can test (the list columns reasons/patterns are not filterable).
-_VERDICT_FILTERABLE = frozenset(
-    f.name for f in verdict_schema() if f.name in VERDICT_FIELDS and not pa.types.is_nested(f.type)
-)
 _VERDICT_TYPES = {f.name: f.type for f in verdict_schema()}
+_VERDICT_SET = frozenset(VERDICT_FIELDS)
+# Every column a filter may name, with its type in the current schema (older shards lack some
+# nullable columns: they read as null).
+_COLUMN_TYPES: dict[str, pa.DataType] = {
+    **{f.name: f.type for f in shard_schema()},
+    **{f.name: f.type for f in verdict_schema() if f.name in VERDICT_FIELDS},
+}
 _FILTER_ALIASES = {"cameras": "camera", "scenes": "scene"}
 _BLOB_CACHE_ENTRIES = 8  # (shard, row group, column) chunks kept; a clip touches a few groups
 
@@ -651,8 +659,9 @@ class LabelSet:
         return verdicts
 
     # -- listing ------------------------------------------------------------------------------
+    @property
     def scenes(self) -> list[str]:
-        """Scene ids of the build (or of ``scenes=``), in manifest order."""
+        """Scene ids of the build (or of ``scenes=``), in manifest order (a new list each time)."""
         return [s.scene for s in self._shards]
 
     def shard_meta(self, scene: str) -> dict[str, Any]:
@@ -680,85 +689,225 @@ class LabelSet:
         return int(sum(s.rows for s in self._shards))
 
     # -- selection --------------------------------------------------------------------------
-    def rows(self, scene: str | Iterable[str] | None = None, **filters: Any) -> Iterator[Row]:
+    def rows(
+        self,
+        scene: str | Iterable[str] | None = None,
+        where: str | pc.Expression | None = None,
+        **filters: Any,
+    ) -> Iterator[Row]:
         """Rows matching every predicate, in manifest then file order; blobs are not read.
 
-        Predicates: ``accepted_only=True`` (accepted rows only), ``cameras=[...]`` (or ``camera=``),
-        and ``column=value`` for any scalar column (``dataset``, ``split``, ``frame_index``,
-        ``accepted``...): a list/tuple/set means "one of", ``None`` means null. Row groups whose
-        statistics (or the scene's verdicts) exclude a predicate are skipped without reading them.
+        Predicates (all combined with "and"):
+
+        * ``where="abs_rel < 0.1 and camera == 'CAM_FRONT'"``: a filter string over column names
+          (label columns and the verdict columns ``accepted``, ``reasons``, ``patterns``) with
+          ``== != < <= > >=`` (chains such as ``0.05 < abs_rel <= 0.1``), ``and``/``or``/``not``,
+          parentheses, ``in (...)`` / ``not in (...)``, ``is null`` / ``is not null``,
+          ``'sky' in patterns`` for the list columns, and a bare bool column (``accepted``); parsed
+          by :mod:`labelgen.rowfilter`, never evaluated as Python.
+        * ``where=pc.field("abs_rel") < 0.1``: a ``pyarrow.compute`` / ``pyarrow.dataset``
+          expression, evaluated by Arrow on each row group's non-blob and verdict columns.
+        * ``accepted_only=True`` (accepted rows only), ``cameras=[...]`` (or ``camera=``), and
+          ``column=value`` equality for any scalar column (``dataset``, ``split``,
+          ``frame_index``, ``accepted``...): a list/tuple/set means "one of", ``None`` means null.
+          Equality on a float column (``abs_rel=0.1``) is refused: it matches only bit-identical
+          values; use a range in ``where=``.
+
+        A name that is not a column is an error listing the filterable columns. Row groups are
+        pruned before they are read: from the min/max/null statistics of the label columns
+        (equality, ranges, ``in``, ``and``/``or``/``not``; for an Arrow expression, Arrow's own
+        statistics pruning when it names only label columns) and from the scene's verdicts (for
+        filters on ``accepted``).
         """
-        preds = self._predicates(filters)
+        node = self._predicates(filters)
+        expr = None
+        if isinstance(where, str):
+            try:
+                node = _and(node, rowfilter.parse(where, self._where_columns()))
+            except rowfilter.WhereError as exc:
+                raise ReaderError(str(exc)) from None
+        elif isinstance(where, pc.Expression):
+            expr = where
+            self._check_expression(expr)
+        elif where is not None:
+            raise ReaderError(
+                f'rows(where={where!r}): where= takes a string ("abs_rel < 0.1") or a pyarrow.compute '
+                f"Expression (pc.field('abs_rel') < 0.1), not {type(where).__name__}"
+            )
         if scene is None:
             shard_ids = list(range(len(self._shards)))
         else:
             wanted = [scene] if isinstance(scene, str) else list(scene)
             shard_ids = [self._shard_of(s) for s in wanted]
         for sid in shard_ids:
-            yield from self._shard_rows(sid, preds)
+            yield from self._shard_rows(sid, node, expr)
 
-    def _predicates(self, filters: dict[str, Any]) -> list[tuple[str, set[Any] | None]]:
-        preds: list[tuple[str, set[Any] | None]] = []
+    def _where_columns(self) -> dict[str, pa.DataType]:
+        """Columns a filter may name, with their Arrow types: every non-blob label column and the
+        verdict columns (the list columns ``reasons`` / ``patterns`` only for ``'x' in column``)."""
+        return {
+            name: t
+            for name, t in _COLUMN_TYPES.items()
+            if name not in BLOB_COLUMNS and (not pa.types.is_nested(t) or name in VERDICT_FIELDS)
+        }
+
+    def _filterable(self) -> set[str]:
+        """Columns a keyword filter may name: the scalar ones."""
+        return {n for n, t in self._where_columns().items() if not pa.types.is_nested(t)}
+
+    def _filter_help(self) -> str:
+        lists = sorted(n for n, t in self._where_columns().items() if pa.types.is_nested(t) and n in VERDICT_FIELDS)
+        return (
+            f"filterable columns: {', '.join(sorted(self._filterable()))} (plus accepted_only=True, cameras=[...], "
+            f"and in where=, \"'x' in <list column>\" for {', '.join(lists)})"
+        )
+
+    def _predicates(self, filters: dict[str, Any]) -> rowfilter.Node | None:
+        parts: list[rowfilter.Node] = []
         if filters.pop("accepted_only", False):
-            preds.append(("accepted", {True}))
+            parts.append(rowfilter.Compare("accepted", "==", True))
         filterable = self._filterable()
+        types = self._where_columns()
         for key, value in filters.items():
             column = _FILTER_ALIASES.get(key, key)
             if column in BLOB_COLUMNS or column not in filterable:
-                raise ReaderError(
-                    f"rows(): cannot filter on {key!r}; filterable columns: {', '.join(sorted(filterable))} "
-                    f"(plus accepted_only=True and cameras=[...])"
-                )
+                raise ReaderError(f"rows(): cannot filter on {key!r}; {self._filter_help()}")
             if value is None:
-                preds.append((column, None))
-            elif isinstance(value, (list, tuple, set, frozenset)):
-                preds.append((column, set(value)))
-            else:
-                preds.append((column, {value}))
-        return preds
+                parts.append(rowfilter.IsNull(column))
+                continue
+            values = tuple(value) if isinstance(value, (list, tuple, set, frozenset)) else (value,)
+            if pa.types.is_floating(types[column]) and any(v is not None for v in values):
+                raise ReaderError(
+                    f"rows({key}={value!r}): {column} is a float column and a keyword filter is an equality test, "
+                    f'which matches only bit-identical values; use a range, e.g. rows(where="{column} < '
+                    f'{values[0]!r}") or rows(where="{values[0]!r} <= {column} < ...")'
+                )
+            node = rowfilter.is_in(column, sorted(values, key=repr))
+            try:
+                rowfilter.check_types(node, types, f"rows({key}={value!r})")
+            except rowfilter.WhereError as exc:
+                raise ReaderError(str(exc)) from None
+            parts.append(node)
+        return _and(None, *parts)
 
-    def _filterable(self) -> set[str]:
-        if not self._shards:
-            return set(_VERDICT_FILTERABLE)
-        pf = self._file(0)
-        labels = {f.name for f in pf.schema_arrow if not pa.types.is_nested(f.type) and f.name not in BLOB_COLUMNS}
-        return labels | _VERDICT_FILTERABLE
+    def _check_expression(self, expr: pc.Expression) -> None:
+        """An Arrow expression names only filterable columns and evaluates to booleans."""
+        schema = pa.schema([pa.field(n, t) for n, t in self._where_columns().items()])
+        try:
+            result = schema.empty_table().filter(expr)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as exc:
+            msg = _one_line(exc)
+            if "No match for FieldRef" in msg:
+                name = msg.split("FieldRef.Name(", 1)[-1].split(")", 1)[0]
+                raise ReaderError(f"rows(where={expr}): {name!r} is not a column; {self._filter_help()}") from None
+            raise ReaderError(f"rows(where={expr}): the expression does not apply to the columns ({msg})") from None
+        del result
 
-    def _shard_rows(self, sid: int, preds: list[tuple[str, set[Any] | None]]) -> Iterator[Row]:
+    def _group_stats(
+        self, sid: int, group: int, verdicts: _Verdicts | None
+    ) -> Callable[[str], rowfilter.ColumnStats | None]:
+        """Statistics of one row group, per column: the shard's Parquet statistics for label columns,
+        exact ones computed from the scene's verdicts (when read) for verdict columns."""
+        shard = self._shards[sid]
+        rg = self._file(sid).metadata.row_group(group)
+
+        def stats(column: str) -> rowfilter.ColumnStats | None:
+            floating = pa.types.is_floating(_COLUMN_TYPES.get(column, pa.null()))
+            if column in VERDICT_FIELDS:
+                if verdicts is None:
+                    return None
+                return rowfilter.ColumnStats.of_values(verdicts.columns[column][_group_slice(shard, group)], floating)
+            if column not in shard.names:  # a nullable column this shard predates: all null
+                return rowfilter.ColumnStats(rg.num_rows, rg.num_rows)
+            s = rg.column(shard.names.index(column)).statistics
+            if s is None:
+                return None
+            has = bool(s.has_min_max)
+            return rowfilter.ColumnStats(
+                num_rows=rg.num_rows,
+                null_count=s.null_count if s.has_null_count else None,
+                min=s.min if has else None,
+                max=s.max if has else None,
+                has_min_max=has,
+                floating=floating,
+            )
+
+        return stats
+
+    def _expression_groups(self, sid: int, expr: pc.Expression) -> set[int] | None:
+        """Row groups Arrow's statistics pruning keeps for ``expr``; None when it cannot tell (the
+        expression names a verdict column, which the shard does not hold)."""
+        import pyarrow.dataset as ds
+        import pyarrow.fs as pafs
+
+        shard = self._shards[sid]
+        try:
+            fragment = ds.ParquetFileFormat().make_fragment(str(shard.path), filesystem=pafs.LocalFileSystem())
+            pieces = fragment.split_by_row_group(expr, schema=fragment.physical_schema)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError):
+            return None
+        return {g.id for piece in pieces for g in piece.row_groups}
+
+    def _shard_rows(self, sid: int, node: rowfilter.Node | None, expr: pc.Expression | None) -> Iterator[Row]:
         shard = self._shards[sid]
         pf = self._file(sid)
         md = pf.metadata
-        label_preds = [p for p in preds if p[0] not in VERDICT_FIELDS]
-        verdict_preds = [p for p in preds if p[0] in VERDICT_FIELDS]
-        groups = [g for g in range(md.num_row_groups) if _group_may_match(md, shard.names, g, label_preds)]
+        groups = list(range(md.num_row_groups))
+        needs_verdicts = expr is not None or (node is not None and bool(rowfilter.columns_of(node) & _VERDICT_SET))
         verdicts: _Verdicts | None = None
-        verdict_mask = None
-        if verdict_preds and groups:
-            verdicts = self._scene_verdicts(sid)
-            verdict_mask = _row_mask(verdicts.table(), verdict_preds)
-            groups = [g for g in groups if verdict_mask[_group_slice(shard, g)].any()]
+        if node is not None:
+            groups = [g for g in groups if rowfilter.may_match(node, self._group_stats(sid, g, None))]
+            if groups and needs_verdicts and rowfilter.columns_of(node) & _VERDICT_SET:
+                verdicts = self._scene_verdicts(sid)
+                groups = [g for g in groups if rowfilter.may_match(node, self._group_stats(sid, g, verdicts))]
+        if expr is not None and groups:
+            kept = self._expression_groups(sid, expr)
+            if kept is not None:
+                groups = [g for g in groups if g in kept]
         self.stats.row_groups_pruned += md.num_row_groups - len(groups)
         for g in groups:
             with self._reading(shard.path):
                 table = pf.read_row_group(g, columns=shard.meta_columns)
             self.stats.row_groups_read += 1
             self.stats.parquet_bytes += _chunk_bytes(md, shard.names, g, shard.meta_columns)
-            mask = _row_mask(table, label_preds)
-            if verdict_mask is not None:
-                vm = verdict_mask[_group_slice(shard, g)]
-                mask = vm if mask is None else mask & vm
-            positions = np.flatnonzero(mask) if mask is not None else np.arange(table.num_rows)
+            off = shard.group_offsets[g]
+            if needs_verdicts:
+                if verdicts is None:
+                    verdicts = self._scene_verdicts(sid)
+                for name in VERDICT_FIELDS:
+                    values = verdicts.columns[name][off : off + table.num_rows]
+                    table = table.append_column(name, pa.array(values, type=_VERDICT_TYPES[name]))
+            try:
+                keep = rowfilter.mask(node, table, _COLUMN_TYPES)
+            except rowfilter.WhereError as exc:
+                raise ReaderError(f"rows(): {exc}") from None
+            if expr is not None:
+                keep &= self._expression_mask(table, expr)
+            positions = np.flatnonzero(keep)
             if len(positions) == 0:
                 continue
             if verdicts is None:
                 verdicts = self._scene_verdicts(sid)
             with self._reading(shard.path):
-                columns = {name: table.column(name).to_pylist() for name in table.column_names}
-            off = shard.group_offsets[g]
+                columns = {name: table.column(name).to_pylist() for name in shard.meta_columns}
             for name in VERDICT_FIELDS:
                 columns[name] = verdicts.columns[name][off : off + table.num_rows]
             for pos in positions.tolist():
                 yield Row({name: columns[name][pos] for name in columns}, self, sid, g, pos)
+
+    def _expression_mask(self, table: pa.Table, expr: pc.Expression) -> np.ndarray:
+        """Where an Arrow expression is true on ``table`` (columns the shard predates read as null)."""
+        for name, t in _COLUMN_TYPES.items():
+            if name not in table.column_names and name not in BLOB_COLUMNS:
+                table = table.append_column(name, pa.nulls(table.num_rows, type=t))
+        keep = np.zeros(table.num_rows, dtype=bool)
+        indexed = table.append_column("__labelgen_row", pa.array(np.arange(table.num_rows)))
+        try:
+            hits = indexed.filter(expr).column("__labelgen_row").to_numpy()
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as exc:
+            raise ReaderError(f"rows(where={expr}): {_one_line(exc)}") from None
+        keep[hits] = True
+        return keep
 
     def _blob(self, sid: int, group: int, pos: int, column: str) -> Any:
         key = (sid, group, column)
@@ -1016,55 +1165,6 @@ def _chunk_bytes(md: pq.FileMetaData, names: list[str], group: int, columns: Ite
     return int(sum(rg.column(names.index(c)).total_compressed_size for c in columns))
 
 
-def _group_may_match(md: pq.FileMetaData, names: list[str], group: int, preds: list[tuple[str, set | None]]) -> bool:
-    """False when the row group's statistics prove that some predicate matches none of its rows."""
-    rg = md.row_group(group)
-    for column, allowed in preds:
-        stats = rg.column(names.index(column)).statistics
-        if stats is None:
-            continue
-        if allowed is None:
-            if stats.has_null_count and stats.null_count == 0:
-                return False
-            continue
-        if stats.has_null_count and stats.null_count == rg.num_rows:
-            return False
-        if not stats.has_min_max:
-            continue
-        lo, hi = stats.min, stats.max
-        if not any(_within(v, lo, hi) for v in allowed):
-            return False
-    return True
-
-
-def _within(value: Any, lo: Any, hi: Any) -> bool:
-    try:
-        if isinstance(value, float) and math.isnan(value):
-            return True
-        return bool(lo <= value <= hi)
-    except TypeError:  # value of another type than the column (e.g. str for an int column): keep the group
-        return True
-
-
-def _row_mask(table: pa.Table, preds: list[tuple[str, set | None]]) -> np.ndarray | None:
-    mask = None
-    for column, allowed in preds:
-        col = table.column(column)
-        if allowed is None:
-            m = pc.is_null(col)
-        else:
-            try:
-                values = pa.array(sorted(allowed, key=repr), type=col.type)
-            except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError):
-                raise ReaderError(
-                    f"rows(): {column}={sorted(allowed, key=repr)!r} does not match the column type {col.type}"
-                ) from None
-            m = pc.fill_null(pc.is_in(col, value_set=values), False)
-        arr = m.to_numpy(zero_copy_only=False)
-        mask = arr if mask is None else mask & arr
-    return mask
-
-
 # --- the manifest against itself ------------------------------------------------------------------
 
 _COUNT_KEYS = ("accepted", "rejected", "errors")
@@ -1304,3 +1404,11 @@ def geometry_finite(row: Mapping[str, Any]) -> bool:
         if not (K_label[0] > 0 and K_label[4] > 0):
             return False
     return bool(K[0] > 0 and K[4] > 0)
+
+
+def _and(node: rowfilter.Node | None, *more: rowfilter.Node | None) -> rowfilter.Node | None:
+    """The conjunction of the filters given (None: no filter)."""
+    parts = [n for n in (node, *more) if n is not None]
+    if not parts:
+        return None
+    return parts[0] if len(parts) == 1 else rowfilter.And(tuple(parts))

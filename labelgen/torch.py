@@ -214,7 +214,7 @@ class Clips(Dataset):
         self._clips: list[tuple[str, list[int], list[list[_View]], list[str]]] = []
         self._T_ref: dict[str, np.ndarray] = {}
         self._rays: OrderedDict[tuple, np.ndarray] = OrderedDict()
-        for scene in scenes if scenes is not None else self.labels.scenes():
+        for scene in scenes if scenes is not None else self.labels.scenes:
             self._index_scene(scene, cameras)
         if not self._clips:
             raise ReaderError(

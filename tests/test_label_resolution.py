@@ -351,4 +351,4 @@ def test_verify_and_inspect_read_the_stored_size(builds):
 def _first_scene(out: Path) -> str:
     from labelgen.reader import LabelSet
 
-    return LabelSet(out).scenes()[0]
+    return LabelSet(out).scenes[0]

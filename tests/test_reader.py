@@ -131,7 +131,7 @@ def _truth(world: Path):
 
 def test_rows_list_every_image_without_reading_blobs(sim_build):
     labels = LabelSet(sim_build)
-    assert labels.scenes() == [SCENE]
+    assert labels.scenes == [SCENE]
     rows = list(labels.rows())
     assert len(rows) == 18 == len(labels)
     assert [r["frame_index"] for r in rows[:7]] == [0] * 6 + [1]
@@ -425,7 +425,7 @@ def test_missing_or_resized_verdict_table_is_a_clear_error(sim_build, tmp_path):
 
 def test_scenes_argument_opens_only_those_scenes(sim_build, tmp_path):
     labels = LabelSet(sim_build, scenes=[SCENE])
-    assert labels.scenes() == [SCENE] and len(labels) == 18
+    assert labels.scenes == [SCENE] and len(labels) == 18
     with pytest.raises(ReaderError, match="no scene 'nope'"):
         LabelSet(sim_build, scenes=["nope"])
 

@@ -46,7 +46,7 @@ def built(world, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("built") / "labels"
     result = CliRunner().invoke(cli, nuscenes_build_args(world, out))
     assert result.exit_code == 0, result.output
-    assert LabelSet(out, verify=True).scenes()  # the untouched build passes every check
+    assert LabelSet(out, verify=True).scenes  # the untouched build passes every check
     return out
 
 

@@ -105,8 +105,8 @@ def open_scene(out: Path | str | LabelSet, scene: str) -> LabelSet:
     """The build ``out`` opened on ``scene`` only (its shard and verdict table); an unknown scene
     or an unreadable build is an :class:`InspectError` naming the scenes there are."""
     if isinstance(out, LabelSet):
-        if scene not in out.scenes():
-            raise InspectError(f"scene {scene!r} is not in the build {out.out}; scenes: {_hint(out.scenes())}")
+        if scene not in out.scenes:
+            raise InspectError(f"scene {scene!r} is not in the build {out.out}; scenes: {_hint(out.scenes)}")
         return out
     out = Path(out)
     try:

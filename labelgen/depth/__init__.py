@@ -151,7 +151,7 @@ def model_fingerprint(
 
     * onnx / torchscript / moge: backend, weights file name and sha256, the spec as written (the
       explicit ``model_spec`` or the sibling ``<stem>.toml``), and the sha256 of ONNX external-data
-      files (when the ``onnx`` package can list them);
+      files (read from the model's protobuf, so the same whether or not ``onnx`` is installed);
     * sim: backend, seed and a digest of the synthetic world's truth listing;
     * ``python:module:factory``: ``factory.identity(dataset_root=, model_spec=)`` when the factory
       has an ``identity`` attribute (a callable that must not load the model), otherwise the
@@ -161,7 +161,7 @@ def model_fingerprint(
     """
     import hashlib
 
-    from labelgen.depth.spec import resolve_spec, sha256_file
+    from labelgen.depth.spec import onnx_external_data_hashes, resolve_spec, sha256_file
 
     scheme, rest = _parse(model)
     if scheme == "sim":
@@ -195,9 +195,7 @@ def model_fingerprint(
         out["spec"] = resolve_spec(path, model_spec).to_dict()
         out["spec"].pop("source", None)
     if scheme == "onnx":
-        from labelgen.depth.onnx_backend import _external_data_hashes
-
-        ext = _external_data_hashes(path)
+        ext = onnx_external_data_hashes(path)
         if ext:
             out["external_data"] = ext
     return out

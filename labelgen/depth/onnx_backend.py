@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.depth.runner import BatchedDepthRunner
-from labelgen.depth.spec import ModelLoadError, ModelSpec, ModelSpecError, sha256_file
+from labelgen.depth.spec import ModelLoadError, ModelSpec, ModelSpecError, onnx_external_data_hashes
 
 __all__ = ["OnnxDepthModel", "default_providers"]
 
@@ -58,28 +58,6 @@ def _default_threads() -> int:
     except AttributeError:  # pragma: no cover - macOS / Windows
         cores = os.cpu_count() or 1
     return max(1, min(8, cores))
-
-
-def _external_data_hashes(path: Path) -> dict[str, str]:
-    """sha256 of every external-data file the model references (models > 2 GB keep weights outside the
-    .onnx file, so the .onnx hash alone would not identify them). Needs the ``onnx`` package; without it
-    (or for a model with all weights inline) this is empty."""
-    try:
-        import onnx
-        from onnx.external_data_helper import uses_external_data
-    except ImportError:
-        return {}
-    proto = onnx.load(str(path), load_external_data=False)
-    locations = sorted(
-        {
-            entry.value
-            for tensor in proto.graph.initializer
-            if uses_external_data(tensor)
-            for entry in tensor.external_data
-            if entry.key == "location"
-        }
-    )
-    return {loc: sha256_file(path.parent / loc) for loc in locations if (path.parent / loc).is_file()}
 
 
 class OnnxDepthModel(BatchedDepthRunner):
@@ -119,7 +97,7 @@ class OnnxDepthModel(BatchedDepthRunner):
             ) from e
         self.providers = self.session.get_providers()
         self._finish_setup(self._complete_spec())
-        external = _external_data_hashes(self.path)
+        external = onnx_external_data_hashes(self.path)
         if external:
             self.identity["external_data"] = external
 

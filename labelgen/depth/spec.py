@@ -1,7 +1,8 @@
 """Model spec: how to feed a local ONNX / TorchScript depth model and read its outputs.
 
 Public: :class:`ModelSpec`, :class:`ModelSpecError`, :class:`ModelLoadError`, :func:`load_spec`,
-:func:`spec_from_dict`, :func:`find_spec_file`, :func:`resolve_spec`, :func:`sha256_file`, :data:`SPEC_KEYS`.
+:func:`spec_from_dict`, :func:`find_spec_file`, :func:`resolve_spec`, :func:`sha256_file`,
+:func:`onnx_external_data_locations`, :func:`onnx_external_data_hashes`, :data:`SPEC_KEYS`.
 
 A spec is a small TOML file, by default ``<weights stem>.toml`` next to the weights
 (``depth_anything.onnx`` -> ``depth_anything.toml``). Every key is optional::
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import mmap
 import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -45,6 +47,8 @@ __all__ = [
     "ModelSpecError",
     "find_spec_file",
     "load_spec",
+    "onnx_external_data_hashes",
+    "onnx_external_data_locations",
     "resolve_spec",
     "sha256_file",
     "spec_from_dict",
@@ -259,3 +263,124 @@ def sha256_file(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
         while chunk := f.read(chunk_bytes):
             h.update(chunk)
     return h.hexdigest()
+
+
+# --- ONNX external data, read without the onnx package ---------------------------------------------
+#
+# Models over 2 GB keep their weights in files beside the .onnx (TensorProto.external_data, key
+# "location"), so the .onnx hash alone does not identify them. The model identity must not depend on
+# whether the optional ``onnx`` package is installed, so the references are read here from the
+# protobuf wire format directly. Only the messages that can hold a tensor are walked (field numbers
+# from onnx.proto); every other field is skipped by its length without being decoded.
+
+_LEN, _VARINT, _I64, _I32 = 2, 0, 1, 5
+_EXTERNAL = 1  # TensorProto.DataLocation.EXTERNAL
+# message -> {field number: message type of that (length-delimited) field} for the fields walked.
+_ONNX_CHILDREN: dict[str, dict[int, str]] = {
+    "model": {7: "graph", 20: "training", 25: "function"},  # graph, training_info, functions
+    "training": {1: "graph", 2: "graph"},  # initialization, algorithm
+    "graph": {1: "node", 5: "tensor", 15: "sparse"},  # node, initializer, sparse_initializer
+    "node": {5: "attribute"},
+    "function": {7: "node", 11: "attribute"},  # node, attribute_proto
+    "attribute": {5: "tensor", 6: "graph", 10: "tensor", 11: "graph", 22: "sparse", 23: "sparse"},
+    "sparse": {1: "tensor", 2: "tensor"},  # values, indices
+    "tensor": {13: "entry"},  # external_data (StringStringEntryProto)
+    "entry": {},
+}
+_MAX_NESTING = 64
+
+
+class _ProtoError(ValueError):
+    pass
+
+
+def _varint(buf: Any, pos: int, end: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if pos >= end or shift > 63:
+            raise _ProtoError("truncated or overlong varint")
+        b = buf[pos]
+        pos += 1
+        value |= (b & 0x7F) << shift
+        if b < 0x80:
+            return value, pos
+        shift += 7
+
+
+def _walk(buf: Any, pos: int, end: int, kind: str, depth: int, found: set[str]) -> None:
+    """Walk one message of ``kind`` in ``buf[pos:end]``, adding the external-data locations of its tensors."""
+    if depth > _MAX_NESTING:
+        raise _ProtoError("messages nested too deeply")
+    children = _ONNX_CHILDREN[kind]
+    location: str | None = None
+    key = value = None
+    data_location = 0
+    while pos < end:
+        tag, pos = _varint(buf, pos, end)
+        field, wire = tag >> 3, tag & 7
+        if wire == _VARINT:
+            number, pos = _varint(buf, pos, end)
+            if kind == "tensor" and field == 14:
+                data_location = number
+        elif wire == _I64:
+            pos += 8
+        elif wire == _I32:
+            pos += 4
+        elif wire == _LEN:
+            size, pos = _varint(buf, pos, end)
+            stop = pos + size
+            if stop > end:
+                raise _ProtoError("a field runs past the end of its message")
+            if kind == "entry" and field in (1, 2):
+                text = bytes(buf[pos:stop]).decode("utf-8", errors="strict")
+                key, value = (text, value) if field == 1 else (key, text)
+            elif field in children:
+                if children[field] == "entry":
+                    entry: set[str] = set()
+                    _walk(buf, pos, stop, "entry", depth + 1, entry)
+                    location = next(iter(entry), location)
+                else:
+                    _walk(buf, pos, stop, children[field], depth + 1, found)
+            pos = stop
+        else:  # groups (3, 4) are not used by ONNX; 6, 7 do not exist
+            raise _ProtoError(f"unsupported wire type {wire} in field {field}")
+        if pos > end:
+            raise _ProtoError("a field runs past the end of its message")
+    if kind == "entry" and key == "location" and value is not None:
+        found.add(value)
+    if kind == "tensor" and data_location == _EXTERNAL and location is not None:
+        found.add(location)
+
+
+def onnx_external_data_locations(path: str | Path) -> list[str]:
+    """The external-data files (``location`` entries, relative to the model's folder) that the
+    tensors of an ONNX model reference, sorted; ``[]`` for a model with all weights inline.
+
+    Reads the protobuf wire format directly (graph and function initializers, sparse initializers,
+    tensor attributes of nodes and every subgraph), so the answer is the same with or without the
+    ``onnx`` package. The file is memory-mapped: inline weights are skipped, not read.
+    """
+    path = Path(path)
+    found: set[str] = set()
+    try:
+        with open(path, "rb") as f:
+            if f.seek(0, 2) == 0:
+                raise _ProtoError("the file is empty")
+            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+                _walk(buf, 0, len(buf), "model", 0, found)
+    except (_ProtoError, UnicodeDecodeError) as e:
+        raise ModelLoadError(
+            f"{path}: not a readable ONNX model ({e}); the file may be truncated or not ONNX: re-export or re-copy it"
+        ) from e
+    return sorted(found)
+
+
+def onnx_external_data_hashes(path: str | Path) -> dict[str, str]:
+    """sha256 of every external-data file an ONNX model references (:func:`onnx_external_data_locations`)
+    that exists beside it, keyed by its location; ``{}`` for a model with all weights inline."""
+    path = Path(path)
+    return {
+        loc: sha256_file(path.parent / loc)
+        for loc in onnx_external_data_locations(path)
+        if (path.parent / loc).is_file()
+    }
