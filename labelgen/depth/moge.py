@@ -36,6 +36,7 @@ import numpy as np
 
 from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, predict_checked
 from labelgen.depth.spec import ModelLoadError, ModelSpecError, sha256_file
+from labelgen.errors import require_extra
 
 __all__ = ["MoGeModel", "fov_x_degrees", "from_virtual", "needs_resampling", "to_virtual", "virtual_pinhole"]
 
@@ -326,7 +327,7 @@ def _import_moge_v2() -> type:
 
 def _load_checkpoint(path: Path) -> Any:
     """Build MoGe-2 from a local checkpoint dict {"model_config", "model"} (MoGe's own format)."""
-    import torch
+    torch = require_extra("torch", "torch", "the MoGe backend (--model moge:PATH)")
 
     try:
         MoGeV2 = _import_moge_v2()

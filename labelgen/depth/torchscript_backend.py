@@ -28,13 +28,16 @@ import numpy as np
 
 from labelgen.depth.runner import BatchedDepthRunner
 from labelgen.depth.spec import ModelLoadError, ModelSpec, ModelSpecError
+from labelgen.errors import require_extra
 
 __all__ = ["TorchScriptDepthModel", "resolve_torch_device"]
 
 
 def resolve_torch_device(device: str = "cpu") -> str:
-    """ "auto" -> "cuda" when torch sees a GPU, else "cpu"; "cuda[:i]" is checked to exist."""
-    import torch
+    """ "auto" -> "cuda" when torch sees a GPU, else "cpu"; "cuda[:i]" is checked to exist.
+
+    Raises :class:`labelgen.errors.MissingExtraError` (naming ``labelgen[torch]``) without torch."""
+    torch = require_extra("torch", "torch", "a torch depth model (TorchScript or MoGe)")
 
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
@@ -61,8 +64,7 @@ class TorchScriptDepthModel(BatchedDepthRunner):
         device: str = "cpu",
         resize_on_device: bool | None = None,
     ) -> None:
-        import torch
-
+        torch = require_extra("torch", "torch", "the TorchScript backend (--model torchscript:PATH)")
         self._setup(path, spec, batch_size)
         self.device = resolve_torch_device(device)
         self.resize_on_device = self.device != "cpu" if resize_on_device is None else bool(resize_on_device)
