@@ -40,6 +40,7 @@ LAYERS: dict[int, list[str]] = {
         "manifests.sparse_codec",
         "resample",
         "selfmask",
+        "rowfilter",
         "storage",
     ],
     2: ["config", "adapters", "adapters.*"],
