@@ -14,7 +14,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from labelgen import __version__
+from labelgen import __version__, storage
 from labelgen.errors import LabelgenError
 from labelgen.manifests.schema import SCHEMA_VERSION
 from labelgen.manifests.shards import atomic_write_bytes, read_shard_info
@@ -35,9 +35,9 @@ MANIFEST_NAME = "manifest.json"
 VERDICTS_STATE_NAME = "verdicts_state.js"  # under OUT/audit: the current verdicts, read by the report page
 
 
-def build_manifest(out: Path, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def build_manifest(out: Path | str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Manifest of every scene recorded in ``OUT/records`` (built and failed scenes)."""
-    out = Path(out)
+    out = storage.location(out)
     shards: list[dict[str, Any]] = []
     verdicts: list[dict[str, Any]] = []
     failed: list[dict[str, Any]] = []
@@ -92,7 +92,7 @@ def build_manifest(out: Path, extra: dict[str, Any] | None = None) -> dict[str, 
     meta: dict[str, Any] = {}
     if head:
         try:
-            meta = read_shard_info(out / head["shard"]["path"]).meta
+            meta = read_shard_info(storage.join(out, head["shard"]["path"])).meta
         except (OSError, ValueError):
             meta = {}
     manifest: dict[str, Any] = {
@@ -141,11 +141,11 @@ def build_manifest(out: Path, extra: dict[str, Any] | None = None) -> dict[str, 
     return manifest
 
 
-def write_manifest(out: Path, manifest: dict[str, Any]) -> Path:
-    """Write ``OUT/manifest.json`` atomically (temporary, fsync, rename)."""
-    path = Path(out) / MANIFEST_NAME
+def write_manifest(out: Path | str, manifest: dict[str, Any]) -> Path | str:
+    """Write ``OUT/manifest.json`` atomically (temporary, fsync, rename; on an object store one PUT)."""
+    path = storage.join(storage.location(out), MANIFEST_NAME)
     atomic_write_bytes(path, (json.dumps(manifest, indent=2, sort_keys=False) + "\n").encode(), fault="manifest")
-    if (Path(out) / "audit").is_dir():  # an audit report exists: tell its page which verdicts are current
+    if isinstance(path, Path) and (Path(out) / "audit").is_dir():  # an audit report exists: tell its page which verdicts are current
         write_verdicts_state(out, manifest)
     return path
 
@@ -161,10 +161,10 @@ def write_verdicts_state(out: Path, manifest: dict[str, Any]) -> Path:
     return path
 
 
-def load_manifest(out: Path) -> dict[str, Any]:
-    path = Path(out) / MANIFEST_NAME
+def load_manifest(out: Path | str) -> dict[str, Any]:
+    path = storage.join(storage.location(out), MANIFEST_NAME)
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(storage.read_bytes(path))
     except FileNotFoundError:
         raise FileNotFoundError(
             f"{path}: no manifest; is this a labelgen build folder (run `labelgen build` first)?"
@@ -188,6 +188,8 @@ def verdicts_fingerprint(manifest: dict[str, Any]) -> str:
 def stale_audit_note(out: Path, manifest: dict[str, Any] | None = None) -> str | None:
     """A one-line note when ``OUT/audit`` holds a report made for other verdicts than the current
     ones (``None`` when there is no report or it is current)."""
+    if storage.is_uri(out):  # audit reports of a remote build are written locally (docs/storage.md)
+        return None
     summary = Path(out) / "audit" / "summary.json"
     try:
         made_for = json.loads(summary.read_text()).get("verdicts_fingerprint")
