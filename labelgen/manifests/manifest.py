@@ -145,7 +145,8 @@ def write_manifest(out: Path | str, manifest: dict[str, Any]) -> Path | str:
     """Write ``OUT/manifest.json`` atomically (temporary, fsync, rename; on an object store one PUT)."""
     path = storage.join(storage.location(out), MANIFEST_NAME)
     atomic_write_bytes(path, (json.dumps(manifest, indent=2, sort_keys=False) + "\n").encode(), fault="manifest")
-    if isinstance(path, Path) and (Path(out) / "audit").is_dir():  # an audit report exists: tell its page which verdicts are current
+    # An audit report exists: tell its page which verdicts are current (reports of remote builds are local).
+    if isinstance(path, Path) and (Path(out) / "audit").is_dir():
         write_verdicts_state(out, manifest)
     return path
 
