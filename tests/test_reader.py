@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
@@ -551,3 +552,63 @@ def test_a_hand_written_shard_with_a_nan_pose_gives_no_points(sim_build, tmp_pat
                 assert np.isnan(pts).all(), frame  # no point of this row is valid, in any frame
             else:
                 assert np.isfinite(pts).all(axis=-1).sum() == (labels.decode_lidar(row) > 0).sum(), frame
+
+
+def test_where_ranges_and_expressions_select_and_prune(sim_build):
+    labels = LabelSet(sim_build)
+    every = list(labels.rows())
+    expected = [r.index for r in every if r["abs_rel"] is not None and r["abs_rel"] < 0.01]
+    assert 0 < len(expected) < len(every)
+    assert [r.index for r in labels.rows(where="abs_rel < 0.01")] == expected
+    assert [r.index for r in labels.rows(where=pc.field("abs_rel") < 0.01)] == expected
+    front = [r.index for r in every if r["camera"] == "CAM_FRONT" and r["frame_index"] >= 1]
+    assert [r.index for r in labels.rows(where="frame_index >= 1 and camera == 'CAM_FRONT'")] == front
+
+    # A range on frame_index (one frame per row group) reads only the group it can match.
+    labels.stats.reset()
+    rows = list(labels.rows(where="0 < frame_index < 2"))
+    assert {r["frame_index"] for r in rows} == {1} and len(rows) == 6
+    assert labels.stats.row_groups_read == 1 and labels.stats.row_groups_pruned == 2
+    labels.stats.reset()
+    assert len(list(labels.rows(where="not (frame_index <= 1) or frame_index > 5"))) == 6
+    assert labels.stats.row_groups_read == 1 and labels.stats.row_groups_pruned == 2
+    labels.stats.reset()  # an Arrow expression is pruned by Arrow's own statistics pass
+    assert len(list(labels.rows(where=pc.field("frame_index") >= 2))) == 6
+    assert labels.stats.row_groups_read == 1 and labels.stats.row_groups_pruned == 2
+    # Keywords and where= combine with "and".
+    assert [r.index for r in labels.rows(camera="CAM_FRONT", where="frame_index >= 1")] == front
+
+
+def test_where_filters_the_verdict_columns(sim_build, tmp_path):
+    labels = LabelSet(sim_build)
+    every = list(labels.rows())
+    rejected = [r.index for r in every if not r["accepted"]]
+    assert [r.index for r in labels.rows(where="not accepted")] == rejected
+    assert [r.index for r in labels.rows(where=pc.field("accepted") == False)] == rejected  # noqa: E712
+    pattern = next(p for r in every for p in r["patterns"])
+    with_pattern = [r.index for r in every if pattern in r["patterns"]]
+    assert [r.index for r in labels.rows(where=f"'{pattern}' in patterns")] == with_pattern
+    # Re-judged verdicts (frame 1 all rejected) prune its row group for a filter on accepted.
+    out = _copy(sim_build, tmp_path / "labels")
+    _rejudge(out, SCENE, lambda r: r.update(accepted=False) if r["frame_index"] == 1 else None)
+    labels = LabelSet(out)
+    got = list(labels.rows(where="accepted and frame_index <= 1"))
+    assert got and {r["frame_index"] for r in got} == {0}
+    assert labels.stats.row_groups_read == 1 and labels.stats.row_groups_pruned == 2
+
+
+def test_float_equality_and_unknown_names_are_errors_naming_the_fix(sim_build):
+    labels = LabelSet(sim_build)
+    with pytest.raises(ReaderError, match=r"abs_rel is a float column .* rows\(where=\"abs_rel < 0.1\"\)"):
+        list(labels.rows(abs_rel=0.1))
+    with pytest.raises(ReaderError, match="float column"):
+        list(labels.rows(delta1=[1.0, 0.5]))
+    assert list(labels.rows(abs_rel=None)) == [r for r in labels.rows() if r["abs_rel"] is None]  # null test is fine
+    for bad in ({"abs_rl": 1}, {"where": "abs_rl < 0.1"}, {"where": pc.field("abs_rl") < 0.1}):
+        with pytest.raises(ReaderError, match="'abs_rl' is not a column|cannot filter on 'abs_rl'") as exc:
+            list(labels.rows(**bad))
+        assert "filterable columns: abs_rel, abs_rel_holdout, accepted" in str(exc.value)
+    with pytest.raises(ReaderError, match="frame_index is int32 but 'x' is a string"):
+        list(labels.rows(frame_index="x"))
+    with pytest.raises(ReaderError, match="where= takes a string"):
+        list(labels.rows(where=0.1))
