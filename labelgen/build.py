@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labelgen import __version__, scene_task
+from labelgen import __version__, scene_task, storage
 from labelgen.config import dump_toml, label_config, label_hash, verdict_hash
 from labelgen.errors import LabelgenError
 from labelgen.filters.rules import thresholds_for
@@ -141,24 +141,26 @@ class BuildPlan:
     order: list[str] = field(default_factory=list)
 
 
-def _shard_intact(out: Path, rec: dict[str, Any]) -> tuple[bool, bool]:
-    """(intact, tampered): the shard matches its record by size+mtime, or else by its bytes."""
+def _shard_intact(out: Path | str, rec: dict[str, Any]) -> tuple[bool, bool]:
+    """(intact, tampered): the shard matches its record by size+mtime (object store: size+ETag),
+    or else by its bytes."""
     entry = rec.get("shard") or {}
     if file_matches(out, entry):
         return True, False
-    path = out / entry.get("path", "")
-    if not path.is_file() or path.stat().st_size != entry.get("bytes"):
-        return False, path.exists()
+    path = storage.join(out, entry.get("path", ""))
+    st = storage.stat(path)
+    if st is None or st.size != entry.get("bytes"):
+        return False, st is not None
     if file_sha256(path) == entry.get("sha256"):
-        # Same bytes (e.g. copied with a new mtime): keep, and record the new mtime.
-        rec["shard"] = {**entry, "mtime_ns": path.stat().st_mtime_ns}
+        # Same bytes (e.g. copied with a new mtime): keep, and record the new mtime (and ETag).
+        rec["shard"] = {**entry, "mtime_ns": st.mtime_ns, **({"etag": st.etag} if st.etag else {})}
         write_record(out, rec)
         return True, False
     return False, True
 
 
 def plan_build(req: BuildRequest, scenes: list[Scene], label_sha: str, label_meta: dict[str, Any]) -> BuildPlan:
-    out = Path(req.out)
+    out = storage.location(req.out)
     plan = BuildPlan(label_sha256=label_sha, label_meta=label_meta, order=[s.id for s in scenes])
     for scene in scenes:
         rec = None if req.overwrite else read_record(out, scene.id)
@@ -211,6 +213,7 @@ def run_build(
         "model_fingerprint": fingerprint,
         "selection": sel,
         "root": str(req.root),
+        "licence": adapter.licence_for(req.root).to_dict(),  # what the labels inherit (not in the label hash)
     }
     for sub in ("shards", "verdicts", "records"):
         (out / sub).mkdir(parents=True, exist_ok=True)
@@ -222,7 +225,7 @@ def run_build(
     results: list[SceneResult] = [
         SceneResult(s.id, "skipped", rows=r["shard"]["rows"], errors=r["shard"].get("errors", 0)) for s, r in plan.keep
     ]
-    notes: list[str] = []
+    notes: list[str] = list(adapter.notes())  # e.g. scenes outside the selected split
     try:
         elsewhere = _claim_scenes(out, plan, label_sha)
         if elsewhere:

@@ -8,7 +8,16 @@ sample_data and its previous sweeps).
 What it produces:
 
 * One :class:`~labelgen.types.Scene` per ``scene`` record: ``id`` = scene name, ``split`` = the
-  table folder (``v1.0-mini``, ``v1.0-trainval``...), ``num_frames`` = ``nbr_samples``.
+  selected split (``train``, ``val``...; with the default ``all``, the table folder ``v1.0-mini``,
+  ``v1.0-trainval``...), ``num_frames`` = ``nbr_samples``.
+* Splits (the ``split`` argument, ``labelgen build --split``): ``all`` (default: every scene of the
+  table folder) or one of the official scene lists ``train`` (700 scenes), ``val`` (150), ``test``
+  (150), ``mini_train`` (8), ``mini_val`` (2), copied from the nuScenes devkit's
+  ``nuscenes/utils/splits.py`` into ``nuscenes_splits.json`` (package data; its ``source`` names
+  the devkit version). Scenes of the table folder outside the list are left out
+  (:meth:`NuScenesAdapter.notes` says how many); a root holding none of the list's scenes (the
+  synthetic world, a custom sample) is a :class:`DatasetError` saying so; an unknown split name is
+  one listing the known ones.
 * One :class:`~labelgen.types.Frame` per keyframe ``sample`` (~2 Hz), reached from
   ``first_sample_token`` through ``next``, subsampled by time with ``rate_hz``
   (:mod:`labelgen.adapters.sampling`; the default 2.0 keeps every keyframe, 1.0 every other one);
@@ -57,7 +66,7 @@ import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -67,7 +76,7 @@ from labelgen.adapters.sampling import keeps_all, rate_option, select_by_rate
 from labelgen.geometry import make_T, transform_points
 from labelgen.types import Camera, Frame, Scene
 
-__all__ = ["NuScenesAdapter", "DEVKIT_CAMERA_ORDER", "LIDAR_CHANNEL"]
+__all__ = ["NuScenesAdapter", "DEVKIT_CAMERA_ORDER", "LIDAR_CHANNEL", "SPLITS", "official_splits"]
 
 # The devkit's camera order (NuScenes.render_sample's valid channels).
 DEVKIT_CAMERA_ORDER = (
@@ -104,6 +113,25 @@ _TABLE_FIELDS: dict[str, tuple[str, ...]] = {
 }
 
 
+# The split names the adapter accepts: every scene, or one of the official scene lists.
+SPLITS: tuple[str, ...] = ("all", "train", "val", "test", "mini_train", "mini_val")
+_SPLITS_FILE = "nuscenes_splits.json"
+_OFFICIAL: dict[str, Any] | None = None
+
+
+def official_splits() -> dict[str, Any]:
+    """The official scene lists (package data ``nuscenes_splits.json``, written from the nuScenes
+    devkit by ``scripts/nuscenes_splits.py``): ``{"source": {...}, "versions": {split: table
+    folder}, "splits": {split: [scene names]}}``. Read once per process."""
+    global _OFFICIAL
+    if _OFFICIAL is None:
+        from importlib import resources
+
+        text = resources.files("labelgen.adapters").joinpath(_SPLITS_FILE).read_text(encoding="utf-8")
+        _OFFICIAL = json.loads(text)
+    return _OFFICIAL
+
+
 def _pose(record: dict, path: Path) -> np.ndarray:
     """4x4 transform of a calibrated_sensor / ego_pose record (rotation (w,x,y,z), translation) of
     the table file ``path``; a :class:`~labelgen.adapters.validate.GeometryError` naming the file and
@@ -121,13 +149,17 @@ class NuScenesAdapter(Adapter):
     Args:
         root: the nuScenes root (contains ``samples/``, ``sweeps/`` and ``v1.0-*/``).
         version: table folder name, default ``v1.0-mini``.
-        split: unused (nuScenes splits are scene lists, selected by the caller).
+        split: ``all`` (default, every scene) or an official scene list: ``train``, ``val``,
+            ``test``, ``mini_train``, ``mini_val``.
         options: :class:`NuScenesAdapter.Options`.
     """
 
     name: ClassVar[str] = "nuscenes"
     description: ClassVar[str] = "nuScenes v1.0 (JSON tables): 2 Hz keyframes, 6 cameras 1600x900, LIDAR_TOP 20 Hz"
-    needs: ClassVar[str] = "root with v1.0-<version>/*.json tables and the samples/ (and sweeps/ for sweeps>0) folders"
+    needs: ClassVar[str] = (
+        "root with v1.0-<version>/*.json tables and the samples/ (and sweeps/ for sweeps>0) folders; "
+        "--split all (default) or an official scene list: train, val, test, mini_train, mini_val"
+    )
     licence: ClassVar[Licence] = Licence(
         name="CC BY-NC-SA 4.0",
         hf_id="cc-by-nc-sa-4.0",
@@ -165,6 +197,25 @@ class NuScenesAdapter(Adapter):
         self._scene_by_name: dict[str, dict] | None = None
         self._channel_of_cs: dict[str, tuple[str, str]] | None = None
         self._sample_index: dict[str, dict[str, str]] | None = None
+        self.split_name: str = self._check_split(split)
+        self._in_split: frozenset[str] | None = (
+            None if self.split_name == "all" else frozenset(official_splits()["splits"][self.split_name])
+        )
+        self._left_out: int = 0  # scenes of the table folder outside the split (set by scenes())
+
+    @staticmethod
+    def _check_split(split: str | None) -> str:
+        """The split's canonical name (``all`` for none); a :class:`DatasetError` listing the known
+        splits for any other name."""
+        if split is None or not str(split).strip():
+            return "all"
+        name = str(split).strip().lower()
+        if name not in SPLITS:
+            raise DatasetError(
+                f"nuScenes split {split!r} is not an official split; known splits: {', '.join(SPLITS)} "
+                "(all = every scene of the table folder; the others are the devkit's scene lists)"
+            )
+        return name
 
     def _identity_files(self, digest: IdentityDigest) -> None:
         """Every JSON table of the version folder, by content."""
@@ -281,11 +332,45 @@ class NuScenesAdapter(Adapter):
     # ----------------------------------------------------------------------------------------
     # Public API
 
+    def _selected(self) -> list[dict]:
+        """The scene records of the split, in ``scene.json`` order (all of them for ``all``); a
+        :class:`DatasetError` when the split lists none of the table folder's scenes."""
+        records = list(self._scenes_by_name().values())
+        if self._in_split is None:
+            return records
+        kept = [rec for rec in records if rec["name"] in self._in_split]
+        self._left_out = len(records) - len(kept)
+        if not kept:
+            examples = ", ".join(rec["name"] for rec in records[:3]) or "none"
+            folder = official_splits()["versions"][self.split_name]
+            raise DatasetError(
+                f"nuScenes split {self.split_name!r} (the official list of {len(self._in_split)} scenes, in "
+                f"{folder}) lists no scene of {self._table_path('scene')} ({len(records)} scene(s), e.g. {examples}): "
+                "this root is not that part of nuScenes (a synthetic world or a custom sample has its own scene "
+                f"names); build it with split all (the default), or read the table folder {folder} "
+                "(--dataset-version) of a nuScenes root"
+            )
+        return kept
+
+    def notes(self) -> list[str]:
+        """``skipped N scenes not in split S`` when the split left scenes of the table folder out."""
+        if self._in_split is None:
+            return []
+        self._selected()
+        if not self._left_out:
+            return []
+        return [
+            f"skipped {self._left_out} scene(s) of {self.version} not in split {self.split_name} "
+            "(the official nuScenes scene list)"
+        ]
+
     def scenes(self) -> list[Scene]:
-        """All scenes of the table folder, in ``scene.json`` order (reads only scene and sensor tables)."""
+        """The scenes of the split (all by default), in ``scene.json`` order (reads only scene and
+        sensor tables)."""
         cams = self._camera_count_hint()
         out = []
-        for rec in self._scenes_by_name().values():
+        split = self.version if self._in_split is None else self.split_name
+        for rec in self._selected():
             n: int | None = int(rec["nbr_samples"])
             skipped: int | None = 0
             if not keeps_all(self.rate_hz):  # subsampling by time needs the keyframe timestamps
@@ -299,7 +384,7 @@ class NuScenesAdapter(Adapter):
                 Scene(
                     id=rec["name"],
                     dataset=self.name,
-                    split=self.version,
+                    split=split,
                     num_frames=n,
                     num_images=None if n is None else n * cams,
                     skipped_frames=skipped,
@@ -324,6 +409,11 @@ class NuScenesAdapter(Adapter):
             raise DatasetError(
                 f"scene {scene_id!r} not in {self.table_dir / 'scene.json'} ({len(scenes)} scenes, e.g. "
                 f"{', '.join(list(scenes)[:3])})"
+            )
+        if self._in_split is not None and scene_id not in self._in_split:
+            raise DatasetError(
+                f"scene {scene_id!r} is not in nuScenes split {self.split_name!r} (the official scene list); "
+                "pick a scene of that split, or build with split all"
             )
         channels = self.camera_channels()
         data_index = self._sample_data_index()
