@@ -3,16 +3,15 @@
 Public: :func:`roe_reference`, :func:`image_metrics`, :data:`DVGT_NUSCENES_THRESHOLDS`,
 :func:`failed_rules`.
 
-These are deliberately simple, slow-but-exact re-implementations (the ROE optimum by linear
-programming) so that the generator's tests and benchmark do not depend on the production
-alignment and filter code they are meant to validate.
+These are deliberately simple, slow-but-exact re-implementations (the ROE optimum by exhaustive
+search over the optimum's vertices, numpy only) so that the generator's tests and benchmark do not
+depend on the production alignment and filter code they are meant to validate.
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.optimize import linprog
 
 __all__ = ["roe_reference", "image_metrics", "DVGT_NUSCENES_THRESHOLDS", "failed_rules"]
 
@@ -28,22 +27,52 @@ DVGT_NUSCENES_THRESHOLDS = {
 }
 
 
+_ANCHOR_BLOCK = 256  # anchors solved at once (a block x n matrix of slopes)
+
+
 def roe_reference(model_depth: np.ndarray, lidar_depth: np.ndarray) -> tuple[float, float]:
-    """argmin over (s, t) of sum_i |s d_i + t - l_i| / l_i, solved exactly as a linear program."""
-    d = np.asarray(model_depth, np.float64)
-    l_ = np.asarray(lidar_depth, np.float64)
-    n = len(d)
+    """argmin over (s, t) of sum_i |s d_i + t - l_i| / l_i, exactly.
+
+    The objective is convex and piecewise linear in (s, t), so a minimum lies on a vertex of the
+    lines ``s d_i + t = l_i``: some residual j is zero there. Fixing j (``t = l_j - s d_j``) leaves
+    ``sum_i w_i |d_i - d_j| |s - k_ij|`` with slopes ``k_ij = (l_i - l_j) / (d_i - d_j)``, minimised
+    by the weighted median of the slopes. Every j is tried (O(n^2 log n), vectorised in blocks) and
+    the best kept. With all d_i equal the scale is not determined: s = 0 and t = the weighted
+    median of l.
+    """
+    d = np.asarray(model_depth, np.float64).ravel()
+    l_ = np.asarray(lidar_depth, np.float64).ravel()
+    if d.shape != l_.shape or len(d) == 0:
+        raise ValueError(f"model and LiDAR depth must be equal-length, non-empty, got {d.shape} and {l_.shape}")
     w = 1.0 / l_
-    # Variables: s, t, e_1..e_n. Constraints: s d + t - e <= l and -s d - t - e <= -l.
-    c = np.concatenate([[0.0, 0.0], w])
-    eye = np.eye(n)
-    A = np.block([[d[:, None], np.ones((n, 1)), -eye], [-d[:, None], -np.ones((n, 1)), -eye]])
-    b = np.concatenate([l_, -l_])
-    bounds = [(None, None), (None, None)] + [(0, None)] * n
-    res = linprog(c, A_ub=A, b_ub=b, bounds=bounds, method="highs")
-    if not res.success:
-        raise RuntimeError(f"ROE reference LP failed: {res.message}")
-    return float(res.x[0]), float(res.x[1])
+    if np.all(d == d[0]):
+        return 0.0, float(_weighted_median(l_[None, :], w[None, :])[0])
+    best = (np.inf, 0.0, 0.0)
+    for j0 in range(0, len(d), _ANCHOR_BLOCK):
+        j = np.arange(j0, min(j0 + _ANCHOR_BLOCK, len(d)))
+        dd = d[None, :] - d[j, None]
+        v = w[None, :] * np.abs(dd)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k = np.where(dd != 0, (l_[None, :] - l_[j, None]) / np.where(dd != 0, dd, 1.0), 0.0)
+        s = _weighted_median(k, v)
+        t = l_[j] - s * d[j]
+        obj = np.sum(w[None, :] * np.abs(s[:, None] * d[None, :] + t[:, None] - l_[None, :]), axis=1)
+        i = int(np.argmin(obj))
+        if obj[i] < best[0]:
+            best = (float(obj[i]), float(s[i]), float(t[i]))
+    return best[1], best[2]
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Per row, a minimiser of sum_i weights_i |x - values_i| (the first value where the sorted
+    cumulative weight reaches half the total). Rows of zero total weight give 0."""
+    order = np.argsort(values, axis=1, kind="stable")
+    vs = np.take_along_axis(values, order, axis=1)
+    cw = np.cumsum(np.take_along_axis(weights, order, axis=1), axis=1)
+    half = cw[:, -1:] / 2.0
+    idx = np.minimum(np.argmax(cw >= half, axis=1), values.shape[1] - 1)
+    out = vs[np.arange(len(vs)), idx]
+    return np.where(cw[:, -1] > 0, out, 0.0)
 
 
 def image_metrics(
