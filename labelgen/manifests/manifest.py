@@ -105,6 +105,7 @@ def build_manifest(out: Path | str, extra: dict[str, Any] | None = None) -> dict
         "config": meta.get("config"),
         "model": meta.get("model"),
         "selection": meta.get("selection"),
+        "licence": _licence(head.get("dataset"), meta),
         "thresholds": (head.get("verdicts") or {}).get("thresholds"),
         "totals": {
             "scenes": len(shards),
@@ -141,9 +142,26 @@ def build_manifest(out: Path | str, extra: dict[str, Any] | None = None) -> dict
     return manifest
 
 
+def _licence(dataset: str | None, meta: dict[str, Any]) -> dict[str, str] | None:
+    """The licence the labels inherit: as the build recorded it in the shard metadata, else (shards
+    written before it was recorded) the adapter's for the recorded dataset and root."""
+    if isinstance(meta.get("licence"), dict):
+        return meta["licence"]
+    from labelgen.adapters import licence_of
+
+    root = meta.get("root")
+    found = licence_of(dataset, root if isinstance(root, str) and not storage.is_uri(root) else None)
+    return found.to_dict() if found is not None else None
+
+
 def write_manifest(out: Path | str, manifest: dict[str, Any]) -> Path | str:
-    """Write ``OUT/manifest.json`` atomically (temporary, fsync, rename; on an object store one PUT)."""
+    """Write ``OUT/manifest.json`` atomically (temporary, fsync, rename; on an object store one PUT),
+    after the dataset card ``OUT/README.md`` (:func:`labelgen.manifests.card.write_card`: only a
+    card labelgen wrote is replaced)."""
+    from labelgen.manifests.card import write_card
+
     path = storage.join(storage.location(out), MANIFEST_NAME)
+    write_card(out, manifest)
     atomic_write_bytes(path, (json.dumps(manifest, indent=2, sort_keys=False) + "\n").encode(), fault="manifest")
     # An audit report exists: tell its page which verdicts are current (reports of remote builds are local).
     if isinstance(path, Path) and (Path(out) / "audit").is_dir():
