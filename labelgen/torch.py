@@ -71,7 +71,7 @@ Clip rules (all documented in docs/schema.md):
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -83,16 +83,27 @@ from labelgen.errors import require_extra
 
 try:
     import torch
-    from torch.utils.data import Dataset
+    from torch.utils.data import Dataset, Sampler
 except ImportError:  # without torch: a MissingExtraError naming labelgen[torch]
     require_extra("torch", "torch", "labelgen.torch (the PyTorch datasets of a build)")
     raise
 
 from labelgen.geometry import inv_T, pixel_rays
 from labelgen.reader import LabelSet, ReaderError, geometry_finite, row_K_label, row_label_size
-from labelgen.resample import resample_sparse
+from labelgen.resample import resample_depth, resample_sparse, scale_K
 
-__all__ = ["Clips", "scale_intrinsics", "resize_depth_nearest", "resize_sparse_depth"]
+__all__ = [
+    "Clips",
+    "DVGTBatches",
+    "DVGTSampler",
+    "BatchPlan",
+    "fit_view",
+    "crop_size",
+    "resized_size",
+    "scale_intrinsics",
+    "resize_depth_nearest",
+    "resize_sparse_depth",
+]
 
 _RAY_CACHE_ENTRIES = 32
 _GEOMETRY = ("K", "K_label", "distortion", "T_ego_cam", "T_world_ego", "frame_T_world_ego")
@@ -378,3 +389,371 @@ class Clips(Dataset):
         else:
             self._rays.move_to_end(key)
         return rays
+
+
+# --- the DVGT training sampler ------------------------------------------------------------------
+
+DVGT_MAX_IMAGES = 48
+DVGT_LONG_SIDE = 518
+DVGT_CROP_LONG = 512
+DVGT_SHORT_SIZES: tuple[int, ...] = tuple(range(144, 225, 16))  # 144, 160, ..., 224
+PATCH = 16
+
+
+def resized_size(width: int, height: int, long_side: int = DVGT_LONG_SIDE) -> tuple[int, int]:
+    """``(W', H')`` of a ``width x height`` image resized isotropically to a long side of ``long_side``
+    (up or down), rounded half up as :func:`labelgen.resample.label_size` rounds: a build with
+    ``[output] label_long_side = long_side`` stores its labels at exactly this size."""
+    width, height, n = int(width), int(height), int(long_side)
+    if width >= height:
+        return n, max(1, (2 * height * n + width) // (2 * width))
+    return max(1, (2 * width * n + height) // (2 * height)), n
+
+
+def crop_size(
+    sizes: Sequence[tuple[int, int]],
+    short: int,
+    long_side: int = DVGT_LONG_SIDE,
+    crop_long: int = DVGT_CROP_LONG,
+    patch: int = PATCH,
+) -> tuple[int, int]:
+    """``(width, height)`` of the centre crop of a batch whose images are ``sizes`` (``(W, H)`` before
+    resizing): the long side ``crop_long``, the short side ``short`` where every resized image is that
+    tall (or wide), else the largest multiple of ``patch`` that fits all of them (KITTI 1242x375
+    resizes to 518x156: 144). Raises :class:`ReaderError` when the images do not share an orientation
+    or nothing fits."""
+    resized = [resized_size(w, h, long_side) for w, h in sizes]
+    landscape = {w >= h for w, h in resized}
+    if len(landscape) != 1:
+        raise ReaderError(f"images of sizes {sorted(set(sizes))} mix landscape and portrait; one batch needs one shape")
+    fits = min(min(w, h) for w, h in resized) // patch * patch
+    if fits < patch or crop_long > long_side or crop_long % patch:
+        raise ReaderError(f"no crop of {crop_long} x a multiple of {patch} fits images of sizes {sorted(set(sizes))}")
+    s = min(int(short), fits)
+    return (crop_long, s) if landscape.pop() else (s, crop_long)
+
+
+def fit_view(
+    image: np.ndarray,
+    depth: np.ndarray | None,
+    K_label: np.ndarray,
+    label_size: tuple[int, int],
+    out_size: tuple[int, int],
+    long_side: int = DVGT_LONG_SIDE,
+    sparse: bool = False,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, bool]:
+    """One view the DVGT way: resize isotropically to a long side of ``long_side``, centre-crop to
+    ``out_size`` (``(W, H)``). Returns ``(image, depth, K, resampled)``.
+
+    ``image`` (H0, W0, 3) is resized with area (down) / bilinear (up) interpolation. ``depth`` (at
+    ``label_size`` with intrinsics ``K_label``; 0 = none) is only cropped when ``label_size`` is the
+    resized size (a build with ``label_long_side = long_side``: ``resampled`` is False); else a dense
+    label is reduced by :func:`labelgen.resample.resample_depth` (majority-valid footprint, nearest
+    valid pixel) or enlarged by nearest pixel centre, and a sparse one (``sparse=True``: LiDAR) goes
+    through :func:`labelgen.resample.resample_sparse` (nearest return per pixel): no rule blends a
+    depth with another or with "no depth". ``K`` is ``K_label`` scaled to the resized size, then
+    shifted by the crop offset: ``cx - x0``, ``cy - y0``.
+    """
+    h0, w0 = image.shape[:2]
+    wr, hr = resized_size(w0, h0, long_side)
+    out_w, out_h = out_size
+    if out_w > wr or out_h > hr:
+        raise ReaderError(f"crop {out_w}x{out_h} is larger than the {wr}x{hr} resized image")
+    x0, y0 = (wr - out_w) // 2, (hr - out_h) // 2
+    if (wr, hr) != (w0, h0):
+        shrink = wr * hr < w0 * h0
+        image = cv2.resize(image, (wr, hr), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    image = np.ascontiguousarray(image[y0 : y0 + out_h, x0 : x0 + out_w])
+    lw, lh = label_size
+    K = scale_K(K_label, lw, lh, wr, hr)
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    resampled = (lw, lh) != (wr, hr)
+    if depth is not None:
+        if resampled and sparse:
+            from labelgen.geometry import SparseDepth
+
+            depth = resample_sparse(SparseDepth.from_dense(depth), wr, hr).to_dense()
+        elif resampled and lw >= wr and lh >= hr:
+            depth = resample_depth(depth, wr, hr)
+        elif resampled:
+            depth = resize_depth_nearest(depth, hr, wr)
+        depth = np.ascontiguousarray(depth[y0 : y0 + out_h, x0 : x0 + out_w])
+    return image, depth, K, resampled
+
+
+@dataclass(frozen=True)
+class BatchPlan:
+    """What one batch holds, drawn by :class:`DVGTSampler` (picklable; a DataLoader sends it to a worker).
+
+    ``source``: index of the label folder in :attr:`DVGTBatches.sources`; ``frames``: the T
+    consecutive frame indices; ``cameras``: the V camera names (in the scene's camera order);
+    ``size``: ``(W, H)`` of every image; ``short_drawn``: the short side drawn before the fall-back.
+    """
+
+    source: int
+    scene: str
+    frames: tuple[int, ...]
+    cameras: tuple[str, ...]
+    size: tuple[int, int]
+    short_drawn: int
+    epoch: int = 0
+    index: int = 0
+
+
+@dataclass
+class _SceneIndex:
+    cameras: tuple[str, ...]  # of the first frame, in shard row order
+    frames: tuple[int, ...]  # frames with every camera present and no error row, sorted
+    sizes: dict[str, tuple[int, int]]  # camera -> image (width, height)
+
+
+class DVGTBatches(Dataset):
+    """Training batches of several label folders, built the way DVGT trains (docs/training.md).
+
+    A map-style dataset whose keys are :class:`BatchPlan` s: :class:`DVGTSampler` draws the plans
+    (in the main process, from its seed and epoch), ``DVGTBatches[plan]`` loads one whole batch, so
+    ``DataLoader(data, sampler=DVGTSampler(data, ...), batch_size=None, num_workers=k)`` yields the
+    same batches for every ``k``.
+
+    Args:
+        sources: label folders and their weights (``{"labels/nuscenes": 2.0, "labels/kitti": 1.0}``),
+            or a list of folders (equal weights) or of ``(folder, weight)`` pairs.
+        long_side / crop_long / short_sizes / max_images / patch: the recipe (518, 512, 144..224
+            in steps of 16, 48 images, 16 px patches).
+        image_root: a mapping folder -> dataset root (or one root for all), as ``LabelSet(image_root=)``.
+        verify: ``LabelSet(verify=True)`` for every folder.
+
+    ``data[plan]`` is a dict (T frames x V views, H x W the plan's size):
+
+    ==============  ===================  =======  ==============================================
+    images          (T, V, 3, H, W)      uint8    RGB, resized and centre-cropped
+    points          (T, V, H, W, 3)      float32  label points in the batch's reference frame (the
+                                                  ego frame of its first frame); 0 where invalid
+    valid           (T, V, H, W)         bool     pixel has a depth and a finite point
+    dense           (T, V)               bool     accepted dense label (else LiDAR depth, sparse)
+    intrinsics      (T, V, 3, 3)         float64  K of the cropped images
+    cam_to_ref      (T, V, 4, 4)         float64  camera -> reference frame
+    ego_poses       (T, 4, 4)            float64  frame t's ego pose in the reference frame
+                                                  (``ego_poses[0]`` is the identity)
+    timestamps_us   (T, V)               int64
+    frame_index     (T,)                 int64
+    scene, cameras, source, plan                  str, list[str], str (the folder), the BatchPlan
+    ==============  ===================  =======  ==============================================
+    """
+
+    def __init__(
+        self,
+        sources: Mapping[str | Path, float] | Sequence[str | Path | tuple[str | Path, float]],
+        long_side: int = DVGT_LONG_SIDE,
+        crop_long: int = DVGT_CROP_LONG,
+        short_sizes: Sequence[int] = DVGT_SHORT_SIZES,
+        max_images: int = DVGT_MAX_IMAGES,
+        patch: int = PATCH,
+        image_root: str | Path | Mapping[str | Path, str | Path] | None = None,
+        verify: bool = False,
+    ) -> None:
+        pairs = (
+            list(sources.items())
+            if isinstance(sources, Mapping)
+            else [(s, 1.0) if isinstance(s, (str, Path)) else (s[0], s[1]) for s in sources]
+        )
+        if not pairs:
+            raise ReaderError("DVGTBatches: no label folder given")
+        bad = [(str(p), w) for p, w in pairs if not (float(w) > 0 and np.isfinite(float(w)))]
+        if bad:
+            raise ReaderError(f"DVGTBatches: weights must be positive numbers, got {bad}")
+        if not short_sizes or any(s % patch or s < patch for s in short_sizes):
+            raise ReaderError(f"DVGTBatches: short_sizes {list(short_sizes)} must be multiples of patch={patch}")
+        if crop_long % patch or crop_long > long_side:
+            raise ReaderError(f"DVGTBatches: crop_long {crop_long} must be a multiple of {patch} and <= {long_side}")
+        if max_images < 1:
+            raise ReaderError(f"DVGTBatches: max_images must be >= 1, got {max_images}")
+        self.long_side, self.crop_long, self.patch = int(long_side), int(crop_long), int(patch)
+        self.short_sizes = tuple(int(s) for s in short_sizes)
+        self.max_images = int(max_images)
+        self.sources = [str(p) for p, _ in pairs]
+        total = sum(float(w) for _, w in pairs)
+        self.weights = [float(w) / total for _, w in pairs]
+        self.labels: list[LabelSet] = []
+        self.scenes: list[dict[str, _SceneIndex]] = []
+        self.views: list[int] = []
+        self.skipped_scenes: dict[str, str] = {}
+        for path in self.sources:
+            root = image_root.get(path) if isinstance(image_root, Mapping) else image_root
+            labels = LabelSet(path, image_root=root, verify=verify)
+            index = {}
+            for scene in labels.scenes:
+                entry = self._index_scene(labels, scene)
+                if isinstance(entry, str):
+                    self.skipped_scenes[f"{path}:{scene}"] = entry
+                else:
+                    index[scene] = entry
+            if not index:
+                raise ReaderError(f"{path}: no scene with a complete frame; skipped: {self.skipped_scenes}")
+            self.labels.append(labels)
+            self.scenes.append(index)
+            self.views.append(max(len(e.cameras) for e in index.values()))
+        self._scene_lists = [sorted(index) for index in self.scenes]
+        self._rays: OrderedDict[tuple, np.ndarray] = OrderedDict()
+
+    def _index_scene(self, labels: LabelSet, scene: str) -> _SceneIndex | str:
+        table = labels.scene_table(scene)
+        frame_idx = table.column("frame_index").to_pylist()
+        if not frame_idx:
+            return "no rows"
+        cams = table.column("camera").to_pylist()
+        errors = table.column("error").to_pylist()
+        widths, heights = table.column("width").to_pylist(), table.column("height").to_pylist()
+        first = min(frame_idx)
+        order = list(dict.fromkeys(c for f, c in zip(frame_idx, cams) if f == first))
+        good: dict[int, set[str]] = {}
+        sizes: dict[str, tuple[int, int]] = {}
+        for f, c, e, w, h in zip(frame_idx, cams, errors, widths, heights):
+            if e is None:
+                good.setdefault(f, set()).add(c)
+                sizes.setdefault(c, (int(w), int(h)))
+        frames = tuple(f for f in sorted(good) if all(c in good[f] for c in order))
+        if not frames:
+            return f"no frame with every camera ({', '.join(order)}) and no error row"
+        try:
+            crop_size([sizes[c] for c in order], min(self.short_sizes), self.long_side, self.crop_long, self.patch)
+        except ReaderError as exc:
+            return str(exc)
+        return _SceneIndex(tuple(order), frames, sizes)
+
+    def plan(self, rng: np.random.Generator, epoch: int = 0, index: int = 0) -> BatchPlan:
+        """Draw one batch: a folder by weight, a scene uniformly, a view count v uniformly in
+        ``[2, views of the folder]`` (at most the scene's cameras), v of the scene's cameras (in its
+        camera order), ``floor(max_images / v)`` consecutive frames (fewer if the scene is shorter)
+        from a uniform start, and the short side uniformly from ``short_sizes`` (see :func:`crop_size`)."""
+        source = int(rng.choice(len(self.sources), p=self.weights))
+        scenes = self._scene_lists[source]
+        scene = scenes[int(rng.integers(len(scenes)))]
+        entry = self.scenes[source][scene]
+        most = self.views[source]
+        v = int(rng.integers(min(2, most), most + 1))
+        v = min(v, len(entry.cameras))
+        picked = np.sort(rng.choice(len(entry.cameras), size=v, replace=False))
+        cameras = tuple(entry.cameras[i] for i in picked)
+        t = min(max(1, self.max_images // v), len(entry.frames))
+        start = int(rng.integers(len(entry.frames) - t + 1))
+        frames = entry.frames[start : start + t]
+        drawn = int(self.short_sizes[int(rng.integers(len(self.short_sizes)))])
+        size = crop_size([entry.sizes[c] for c in cameras], drawn, self.long_side, self.crop_long, self.patch)
+        return BatchPlan(source, scene, tuple(frames), cameras, size, drawn, epoch, index)
+
+    def __len__(self) -> int:
+        """Images in all folders (a DVGTSampler decides how many batches an epoch has)."""
+        return int(sum(len(labels) for labels in self.labels))
+
+    def __getitem__(self, plan: BatchPlan) -> dict[str, Any]:
+        if not isinstance(plan, BatchPlan):
+            raise TypeError(
+                "DVGTBatches is indexed by BatchPlan (from DVGTSampler): "
+                "DataLoader(data, sampler=DVGTSampler(data, batches=N), batch_size=None)"
+            )
+        labels = self.labels[plan.source]
+        T, V = len(plan.frames), len(plan.cameras)
+        W, H = plan.size
+        rows = {
+            (r["frame_index"], r["camera"]): r
+            for r in labels.rows(plan.scene, frame_index=list(plan.frames), camera=list(plan.cameras))
+        }
+        poses = labels.frame_poses(plan.scene)
+        T_ref_world = inv_T(poses[plan.frames[0]])
+        images = np.empty((T, V, 3, H, W), np.uint8)
+        points = np.zeros((T, V, H, W, 3), np.float32)
+        valid = np.zeros((T, V, H, W), bool)
+        dense = np.zeros((T, V), bool)
+        intrinsics = np.empty((T, V, 3, 3), np.float64)
+        cam_to_ref = np.empty((T, V, 4, 4), np.float64)
+        stamps = np.empty((T, V), np.int64)
+        for t, f in enumerate(plan.frames):
+            for v, cam in enumerate(plan.cameras):
+                row = rows.get((f, cam))
+                if row is None or row["error"] is not None:
+                    raise ReaderError(f"{self.sources[plan.source]}: scene {plan.scene} has no image {cam} frame {f}")
+                is_dense = bool(row["accepted"]) and row["depth"] is not None
+                finite = geometry_finite(row)
+                depth = None
+                if finite:
+                    depth = labels.decode_depth(row) if is_dense else labels.decode_lidar(row)
+                img, depth, K, _ = fit_view(
+                    labels.read_image(row),
+                    depth,
+                    row_K_label(row),
+                    row_label_size(row),
+                    (W, H),
+                    self.long_side,
+                    sparse=not is_dense,
+                )
+                images[t, v] = img.transpose(2, 0, 1)
+                intrinsics[t, v] = K
+                stamps[t, v] = int(row["timestamp_us"])
+                dense[t, v] = is_dense
+                with np.errstate(invalid="ignore", over="ignore"):
+                    T_world_cam = np.asarray(row["T_world_ego"], np.float64).reshape(4, 4) @ np.asarray(
+                        row["T_ego_cam"], np.float64
+                    ).reshape(4, 4)
+                    cam_to_ref[t, v] = T_ref_world @ T_world_cam
+                if depth is None:
+                    continue  # non-finite geometry: no valid point
+                dist = row["distortion"]
+                distortion = None if not dist else np.asarray(dist, np.float64)
+                ok = depth > 0
+                _points_in(points[t, v], self._ray_grid(K, distortion, W, H), depth, ok, cam_to_ref[t, v])
+                valid[t, v] = ok
+        ego_poses = np.stack([T_ref_world @ poses[f] for f in plan.frames])
+        return {
+            "images": torch.from_numpy(images),
+            "points": torch.from_numpy(points),
+            "valid": torch.from_numpy(valid),
+            "dense": torch.from_numpy(dense),
+            "intrinsics": torch.from_numpy(intrinsics),
+            "cam_to_ref": torch.from_numpy(cam_to_ref),
+            "ego_poses": torch.from_numpy(ego_poses),
+            "timestamps_us": torch.from_numpy(stamps),
+            "frame_index": torch.tensor(plan.frames, dtype=torch.int64),
+            "scene": plan.scene,
+            "cameras": list(plan.cameras),
+            "source": self.sources[plan.source],
+            "plan": plan,
+        }
+
+    _ray_grid = Clips._ray_grid
+
+
+class DVGTSampler(Sampler):
+    """Draws :class:`BatchPlan` s for :class:`DVGTBatches`: ``batches`` per epoch, plan ``i`` of epoch
+    ``e`` from ``numpy.random.default_rng([seed, e, i])`` alone, so the plans do not depend on the
+    order they are drawn in, on the DataLoader's workers or on earlier epochs.
+
+    Call :meth:`set_epoch` before each epoch (as with ``DistributedSampler``); without it every
+    epoch repeats epoch 0. ``rank`` / ``world_size`` split an epoch's plans between data-parallel
+    processes (plan ``i`` goes to rank ``i % world_size``).
+    """
+
+    def __init__(self, data: DVGTBatches, batches: int, seed: int = 0, rank: int = 0, world_size: int = 1) -> None:
+        if batches < 1:
+            raise ValueError(f"DVGTSampler: batches must be >= 1, got {batches}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"DVGTSampler: rank {rank} is not in [0, world_size={world_size})")
+        self.data, self.batches, self.seed = data, int(batches), int(seed)
+        self.rank, self.world_size = int(rank), int(world_size)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def plan(self, index: int) -> BatchPlan:
+        """Plan ``index`` of the current epoch."""
+        rng = np.random.default_rng([self.seed, self.epoch, int(index)])
+        return self.data.plan(rng, self.epoch, int(index))
+
+    def __iter__(self) -> Iterator[BatchPlan]:
+        for i in range(self.rank, self.batches, self.world_size):
+            yield self.plan(i)
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self.batches, self.world_size))
