@@ -1,6 +1,18 @@
-"""The shards as a PyTorch dataset of DVGT clips (T consecutive 2 Hz frames x N cameras of one scene).
+"""The shards as PyTorch datasets: DVGT clips (T consecutive 2 Hz frames x N cameras of one scene)
+and the DVGT training sampler (batches over several weighted label folders).
 
-Public: :class:`Clips`, :func:`scale_intrinsics`, :func:`resize_depth_nearest`, :func:`resize_sparse_depth`.
+Public: :class:`Clips`, :class:`DVGTBatches`, :class:`DVGTSampler`, :class:`BatchPlan`,
+:func:`fit_view`, :func:`crop_size`, :func:`resized_size`, :func:`scale_intrinsics`,
+:func:`resize_depth_nearest`, :func:`resize_sparse_depth`.
+
+The sampler (docs/training.md): ``DVGTSampler(data, batches=N, seed=s)`` draws one
+:class:`BatchPlan` per batch in the main process -- a folder by weight, a scene, v views in
+``[2, the folder's cameras]``, ``floor(48 / v)`` consecutive frames, a short side in 144..224
+(falling back to the largest multiple of 16 that fits) -- from ``default_rng([seed, epoch, i])``;
+``DVGTBatches[plan]`` loads the batch: images resized to a long side of 518 and centre-cropped to
+512 x short, intrinsics scaled and shifted, labels only cropped when stored at the resized size
+(else resampled without blending), points in the ego frame of the batch's first frame. Use
+``DataLoader(data, sampler=sampler, batch_size=None, num_workers=k)``: the same batches for any k.
 
 ``Clips(OUT, frames=T, views=N, stride=1, accepted_only=False, size=None)[i]`` is a dict:
 
