@@ -26,6 +26,8 @@ without the GIL (``nogil=True``), so the pipeline's threads project cameras in p
 on first use and cached on disk (``cache=True``): the one-off compile takes a few seconds per install.
 """
 
+# ruff: noqa: E741  (d = model depth, l = LiDAR depth in the ROE kernels, as in labelgen.align)
+
 from __future__ import annotations
 
 import math
@@ -334,3 +336,240 @@ def sparse_depth_kernel(
         np.float32(rel),
         np.float32(abs_m),
     )
+
+
+# --------------------------------------------------------------------------------------------------
+# plain ROE (labelgen.align): weighted median by selection and the exact anchor descent
+#
+# These mirror labelgen.align's numpy reference (_wmedian_index_numpy, _roe_plain_numpy) step by step:
+# every per-point expression is the same float64 expression in the same order (so per-point values
+# are bitwise equal), and every decision is the same test. What differs is only the order in which
+# sums are accumulated (sequential here, pairwise or sorted-order cumsums in numpy), i.e. rounding at
+# the 1e-16 relative level; tests/test_cost_align.py compares the two on real and synthetic problems.
+
+
+@numba.njit(inline="always")
+def _key_less(x, i, j):
+    """(x[i], i) < (x[j], j): value order, ties by index (what a stable argsort gives)."""
+    return x[i] < x[j] or (x[i] == x[j] and i < j)
+
+
+@numba.njit(cache=True, nogil=True)
+def _wmedian_select(x, w, idx):
+    """Index ``k`` of the lower weighted median of ``x`` (weights ``w >= 0``): the first element in
+    (value, index) order whose cumulative weight reaches half the total. ``idx`` is an int64 scratch
+    buffer of at least ``x.size`` entries. Quickselect on (value, index) keys with a median-of-3
+    pivot, carrying the weight left of the current range: expected O(N); after ``~2 log2 N`` rounds
+    the remaining range is sorted outright (so the worst case is O(N log N))."""
+    n = x.size
+    for i in range(n):
+        idx[i] = i
+    total = 0.0
+    for i in range(n):
+        total += w[i]
+    half = 0.5 * total
+    lo = 0
+    hi = n - 1
+    acc = 0.0  # weight of the elements before idx[lo] in key order
+    rounds = 8
+    m = n
+    while m > 1:
+        rounds += 2
+        m >>= 1
+    while hi - lo > 16 and rounds > 0:
+        rounds -= 1
+        mid = (lo + hi) >> 1
+        a = idx[lo]
+        b = idx[mid]
+        c = idx[hi]
+        # median of three keys, moved to idx[hi]
+        if _key_less(x, b, a):
+            a, b = b, a
+        if _key_less(x, c, b):
+            b = c
+            if _key_less(x, b, a):
+                b = a
+        if b == idx[lo]:
+            idx[lo] = idx[hi]
+        elif b == idx[mid]:
+            idx[mid] = idx[hi]
+        idx[hi] = b
+        p = b
+        store = lo
+        wl = 0.0
+        for k in range(lo, hi):
+            e = idx[k]
+            if _key_less(x, e, p):
+                idx[k] = idx[store]
+                idx[store] = e
+                wl += w[e]
+                store += 1
+        idx[hi] = idx[store]
+        idx[store] = p
+        if acc + wl >= half:
+            if store == lo:
+                return p
+            hi = store - 1
+        else:
+            acc += wl
+            if acc + w[p] >= half or store == hi:
+                return p
+            acc += w[p]
+            lo = store + 1
+    # the last range: sorted by key (indices ascending, then a stable sort by value), then scanned
+    sub = np.sort(idx[lo : hi + 1])
+    order = np.argsort(x[sub], kind="mergesort")
+    for k in range(order.size):
+        e = sub[order[k]]
+        acc += w[e]
+        if acc >= half:
+            return e
+    return sub[order[order.size - 1]]
+
+
+@numba.njit(cache=True, nogil=True)
+def _roe_objective(s, t, d, l, w):
+    f = 0.0
+    for i in range(d.size):
+        f += w[i] * abs(s * d[i] + t - l[i])
+    return f
+
+
+@numba.njit(cache=True, nogil=True)
+def _vertex_descent(d, l, w, s, t, zero_rel, descent_rel):
+    """labelgen.align._vertex_descent: -1 when (s, t) is optimal, else the point to rotate about."""
+    n = d.size
+    A = 0.0
+    B = 0.0
+    ref = 0.0
+    nz = 0
+    on = np.zeros(n, np.bool_)
+    best_abs = np.inf
+    best_i = 0
+    for i in range(n):
+        sd = s * d[i]
+        rho = sd + t - l[i]
+        tol = zero_rel * (abs(sd) + abs(t) + abs(l[i]))
+        ref += w[i] * (abs(d[i]) + 1.0)
+        if abs(rho) < best_abs:
+            best_abs = abs(rho)
+            best_i = i
+        if abs(rho) <= tol:
+            on[i] = True
+            nz += 1
+        else:
+            sg = (1.0 if rho > 0 else -1.0) * w[i]
+            A += sg * d[i]
+            B += sg
+    if nz == 0:
+        if abs(A) <= descent_rel * ref and abs(B) <= descent_rel * ref:
+            return -1
+        return best_i
+    zi = np.empty(nz, np.int64)
+    k = 0
+    for i in range(n):
+        if on[i]:
+            zi[k] = i
+            k += 1
+    order = np.argsort(d[zi], kind="mergesort")
+    cw = np.empty(nz)
+    cwd = np.empty(nz)
+    acc_w = 0.0
+    acc_wd = 0.0
+    for k in range(nz):
+        i = zi[order[k]]
+        acc_w += w[i]
+        acc_wd += w[i] * d[i]
+        cw[k] = acc_w
+        cwd[k] = acc_wd
+    W = cw[nz - 1]
+    WD = cwd[nz - 1]
+    best_p = np.inf
+    jp = 0
+    best_m = np.inf
+    jm = 0
+    for k in range(nz):
+        dz = d[zi[order[k]]]
+        h = dz * cw[k] - cwd[k] + (WD - cwd[k]) - dz * (W - cw[k])
+        lin = A - B * dz
+        dp = lin + h
+        dm = -lin + h
+        if dp < best_p:
+            best_p = dp
+            jp = k
+        if dm < best_m:
+            best_m = dm
+            jm = k
+    worst = min(best_p, best_m, W - abs(B))
+    if worst >= -descent_rel * ref:
+        return -1
+    j = jp if best_p <= best_m else jm
+    return zi[order[j]]
+
+
+@numba.njit(cache=True, nogil=True)
+def roe_plain_kernel(d, l, w, zero_rel, descent_rel, s_start):
+    """Exact plain ROE by anchor descent (labelgen.align._roe_plain); returns ``(s, t, iterations)``.
+
+    ``d``, ``l``, ``w``: float64 1-D, finite, ``w > 0``, ``d`` not constant. ``s_start``: NaN for the
+    reference's start (the scale-only fit), else the starting scale (a warm start: the same optimum,
+    fewer steps)."""
+    n = d.size
+    idx = np.empty(n, np.int64)
+    q = np.empty(n)
+    c = np.empty(n)
+    r = np.empty(n)
+    any_c = False
+    for i in range(n):
+        q[i] = l[i] / d[i] if d[i] != 0 else 0.0
+        c[i] = w[i] * abs(d[i])
+        if c[i] > 0:
+            any_c = True
+    if s_start == s_start:
+        s0 = s_start
+    else:
+        s0 = q[_wmedian_select(q, c, idx)] if any_c else 1.0
+    for i in range(n):
+        r[i] = l[i] - s0 * d[i]
+    anchor = _wmedian_select(r, w, idx)
+    best_f = np.inf
+    best_s = s0
+    best_t = r[anchor]
+    it = 0
+    for it in range(1, n + 2):
+        # rotation about the anchor: weighted median of the slopes through it
+        dm = d[anchor]
+        lm = l[anchor]
+        for i in range(n):
+            a = d[i] - dm
+            b = l[i] - lm
+            c[i] = w[i] * abs(a)
+            q[i] = b / a if a != 0 else 0.0
+        s = q[_wmedian_select(q, c, idx)]
+        t = lm - s * dm
+        f = _roe_objective(s, t, d, l, w)
+        if not f < best_f:
+            break
+        best_f = f
+        best_s = s
+        best_t = t
+        if f <= 0.0:
+            break
+        for i in range(n):
+            r[i] = l[i] - s * d[i]
+        m2 = _wmedian_select(r, w, idx)
+        f2 = _roe_objective(s, r[m2], d, l, w)
+        if f2 < f * (1.0 - 1e-13):
+            anchor = m2
+            continue
+        j = _vertex_descent(d, l, w, s, t, zero_rel, descent_rel)
+        if j < 0:
+            return best_s, best_t, it
+        anchor = j
+    return best_s, best_t, it
+
+
+@numba.njit(cache=True, nogil=True)
+def wmedian_kernel(x, w):
+    """Index of the lower weighted median of ``x`` (float64, weights >= 0): :func:`_wmedian_select`."""
+    return _wmedian_select(x, w, np.empty(x.size, np.int64))

@@ -43,6 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from labelgen import _kernels
+
 __all__ = [
     "AlignResult",
     "METHODS",
@@ -54,6 +56,8 @@ __all__ = [
     "scale_only",
     "least_squares",
     "roe_objective",
+    "quartiles",
+    "median",
 ]
 
 # Above this many points the truncated variant switches from the exact O(N^2 log N) all-anchor sweep
@@ -221,6 +225,17 @@ def roe_objective(
 
 
 def _wmedian_index(x: np.ndarray, w: np.ndarray) -> int:
+    """Index ``k`` such that ``x[k]`` minimises ``sum_i w_i |x_i - t|`` (the lower weighted median, as
+    :func:`_wmedian_index_numpy` defines it), by the compiled selection
+    :func:`labelgen._kernels.wmedian_kernel` (O(N), no sort)."""
+    return int(_kernels.wmedian_kernel(_f64(x), _f64(w)))
+
+
+def _f64(x: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def _wmedian_index_numpy(x: np.ndarray, w: np.ndarray) -> int:
     """Index ``k`` such that ``x[k]`` minimises ``sum_i w_i |x_i - t|`` over ``t`` (w >= 0, sum > 0).
 
     The lower weighted median: the first value in sorted order whose cumulative weight reaches half
@@ -259,7 +274,9 @@ def _wmedian_index(x: np.ndarray, w: np.ndarray) -> int:
 # plain ROE
 
 
-def _rotate(d: np.ndarray, l: np.ndarray, w: np.ndarray, m: int) -> tuple[float, int]:
+def _rotate(
+    d: np.ndarray, l: np.ndarray, w: np.ndarray, m: int, wmedian: Callable[..., int] | None = None
+) -> tuple[float, int]:
     """Best line through point ``m``: ``min_s sum_j w_j |(d_j - d_m) s - (l_j - l_m)|``.
 
     A weighted median of the slopes ``(l_j - l_m) / (d_j - d_m)`` with weights ``w_j |d_j - d_m|``;
@@ -270,7 +287,7 @@ def _rotate(d: np.ndarray, l: np.ndarray, w: np.ndarray, m: int) -> tuple[float,
     b = l - l[m]
     c = w * np.abs(a)
     q = np.divide(b, a, out=np.zeros_like(b), where=a != 0)
-    k = _wmedian_index(q, c)
+    k = (wmedian or _wmedian_index)(q, c)
     return float(q[k]), k
 
 
@@ -318,20 +335,42 @@ def _vertex_descent(d: np.ndarray, l: np.ndarray, w: np.ndarray, s: float, t: fl
     return int(zi[order[j]])
 
 
-def _roe_plain(d: np.ndarray, l: np.ndarray, w: np.ndarray) -> tuple[float, float, int]:
-    """Exact ROE by anchor descent; returns ``(s, t, iterations)``. See :func:`roe`."""
+def _start_scale(start: float | None) -> float:
+    """A warm start's scale, NaN (no warm start) when none or not a finite number."""
+    return float(start) if start is not None and math.isfinite(start) else math.nan
+
+
+def _roe_plain(d: np.ndarray, l: np.ndarray, w: np.ndarray, start: float | None = None) -> tuple[float, float, int]:
+    """Exact ROE by anchor descent; returns ``(s, t, iterations)``. See :func:`roe`.
+
+    The compiled kernel :func:`labelgen._kernels.roe_plain_kernel`: the steps of
+    :func:`_roe_plain_numpy` (its reference) with O(N) weighted medians and one pass per step.
+    ``start``: a scale to start from instead of the scale-only fit (a warm start, e.g. the scale of
+    a fit on a superset of the points). ``F`` is convex and the descent ends only at a certified
+    optimum, so the result is the same optimum from any start (the same line through the same two
+    points where the optimum is unique, as it is for real-valued data); only the steps are fewer."""
+    s, t, it = _kernels.roe_plain_kernel(_f64(d), _f64(l), _f64(w), _ZERO_REL, _DESCENT_REL, _start_scale(start))
+    return float(s), float(t), int(it)
+
+
+def _roe_plain_numpy(
+    d: np.ndarray, l: np.ndarray, w: np.ndarray, start: float | None = None
+) -> tuple[float, float, int]:
+    """Exact ROE by anchor descent in numpy (the reference of :func:`_roe_plain`)."""
     # start: the exact scale-only fit, then its best shift; the shift's weighted median is a point
     # with zero residual, the first anchor
     q = np.divide(l, d, out=np.zeros_like(l), where=d != 0)
     c = w * np.abs(d)
-    s0 = float(q[_wmedian_index(q, c)]) if np.any(c > 0) else 1.0
+    s0 = _start_scale(start)
+    if math.isnan(s0):
+        s0 = float(q[_wmedian_index_numpy(q, c)]) if np.any(c > 0) else 1.0
     r = l - s0 * d
-    anchor = _wmedian_index(r, w)
+    anchor = _wmedian_index_numpy(r, w)
     best_f, best_s, best_t = math.inf, s0, float(r[anchor])
     # every step strictly lowers F, and the value after a rotation about a point is the best over all
     # lines through it, so no anchor repeats: at most n steps, in practice a handful
     for it in range(1, d.size + 2):
-        s, _ = _rotate(d, l, w, anchor)
+        s, _ = _rotate(d, l, w, anchor, _wmedian_index_numpy)
         t = float(l[anchor] - s * d[anchor])
         f = _objective(s, t, d, l, w, None)
         if not f < best_f:
@@ -341,7 +380,7 @@ def _roe_plain(d: np.ndarray, l: np.ndarray, w: np.ndarray) -> tuple[float, floa
             break
         # shift re-optimised at this scale: if it moves, its median point is a better anchor
         r = l - s * d
-        m2 = _wmedian_index(r, w)
+        m2 = _wmedian_index_numpy(r, w)
         f2 = _objective(s, float(r[m2]), d, l, w, None)
         if f2 < f * (1.0 - 1e-13):
             anchor = m2
@@ -708,6 +747,7 @@ def roe(
     weights: np.ndarray | None = None,
     trunc: float | None = None,
     min_points: int = 2,
+    start: float | None = None,
 ) -> AlignResult:
     """Robust scale + shift of model depth ``d`` onto LiDAR depth ``l`` (DVGT's ROE), exact.
 
@@ -784,7 +824,7 @@ def roe(
             raise ValueError(f"roe: trunc must be a positive finite number, got {trunc!r}")
         s, t, gap = _roe_trunc(d, l, w, tau)
         return _finish(s, t, d, l, w, tau, gap=gap / d.size)
-    s, t, _ = _roe_plain(d, l, w)
+    s, t, _ = _roe_plain(d, l, w, start=start)
     return _finish(s, t, d, l, w, None, gap=0.0)
 
 
@@ -867,11 +907,48 @@ def _trunc_objectives(
     return out
 
 
+def quartiles(x: np.ndarray) -> tuple[float, float]:
+    """``np.percentile(x, [25, 75])`` of a 1-D float64 array without NaN, bitwise (the same order
+    statistics by one ``np.partition`` and numpy's linear-interpolation formula), in a tenth of the
+    time (numpy's general path costs ~100-200 us per call on a few thousand points)."""
+    x = np.asarray(x, dtype=np.float64)
+    n = x.size
+    if n == 0:
+        raise ValueError("quartiles of an empty array")
+    if n == 1:
+        return float(x[0]), float(x[0])
+    out = []
+    idx = []
+    for q in (0.25, 0.75):
+        v = n * q + (1.0 - q) - 1.0  # numpy's virtual index for method "linear" (alpha = beta = 1)
+        lo = int(math.floor(v))
+        idx.append((lo, min(lo + 1, n - 1), v - lo))
+    part = np.partition(x, sorted({k for i in idx for k in i[:2]}))
+    for lo, hi, g in idx:
+        a, b = part[lo], part[hi]
+        diff = b - a
+        out.append(float(b - diff * (1.0 - g)) if g >= 0.5 else float(a + diff * g))
+    return out[0], out[1]
+
+
+def median(x: np.ndarray) -> float:
+    """``np.median(x)`` of a 1-D float64 array without NaN, bitwise, by one ``np.partition``."""
+    x = np.asarray(x, dtype=np.float64)
+    n = x.size
+    if n == 0:
+        raise ValueError("median of an empty array")
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, [k - 1, k])
+    return float((part[k - 1] + part[k]) / 2.0)
+
+
 def _flat(s: float, t: float, d: np.ndarray, l: np.ndarray) -> bool:
     """Whether the line ``s d + t`` is much flatter than the LiDAR over the points (IQR ratio below
     ``ROBUST_FLAT``): the signature of a fit pulled by leverage points."""
-    ql = np.percentile(l, [25.0, 75.0])
-    qd = np.percentile(d, [25.0, 75.0])
+    ql = quartiles(l)
+    qd = quartiles(d)
     return bool(abs(s) * (qd[1] - qd[0]) < ROBUST_FLAT * (ql[1] - ql[0]))
 
 
@@ -891,7 +968,7 @@ def _mm_descent(
         di = d[inl]
         if np.all(di == di[0]):
             break
-        s1, t1, _ = _roe_plain(di, l[inl], w[inl])
+        s1, t1, _ = _roe_plain(di, l[inl], w[inl], start=s)  # warm start: the same optimum
         f1 = _objective(s1, t1, d, l, w, tau)
         if not f1 < f * (1.0 - 1e-14):
             break
@@ -906,6 +983,7 @@ def roe_robust(
     tau: float = ROBUST_TAU,
     min_points: int = 2,
     pairs: int = ROBUST_PAIRS,
+    start: float | None = None,
 ) -> AlignResult:
     """Scale + shift that resists gross model-depth outliers: truncated ROE at ``tau``, solved cheaply.
 
@@ -950,7 +1028,7 @@ def roe_robust(
     tau = float(tau)
     if not (np.isfinite(tau) and tau > 0):
         raise ValueError(f"roe_robust: tau must be a positive finite number, got {tau!r}")
-    s, t, _ = _roe_plain(d, l, w)
+    s, t, _ = _roe_plain(d, l, w, start=start)
     e = w * np.abs(s * d + t - l)
     if not np.any(e >= tau) and not _flat(s, t, d, l):
         # Every point within tau of plain ROE's line (a fixed point of the descent below) and the line
@@ -982,6 +1060,7 @@ def fit(
     method: str = "roe_robust",
     trunc: float | None = None,
     min_points: int = 2,
+    start: float | None = None,
 ) -> AlignResult:
     """The alignment ``[align] method`` names, on the given points (what the pipeline, the per-image
     split fits of :mod:`labelgen.filters.metrics` and ``labelgen upgrade`` all call).
@@ -989,11 +1068,15 @@ def fit(
     * ``roe_robust`` (default): :func:`roe_robust` with ``tau = trunc`` (``None``/0: ``ROBUST_TAU``);
     * ``roe``: :func:`roe` (DVGT's plain ROE; ``trunc`` > 0: the certified truncated variant);
     * ``scale_only``: :func:`scale_only`; ``least_squares``: :func:`least_squares`.
+
+    ``start``: a scale near the optimum (e.g. the fit on a superset of the points, as the split fits
+    pass) to start plain ROE's exact descent from: the same result in fewer steps (``roe_robust`` and
+    plain ``roe``; the other methods and truncated ``roe`` ignore it).
     """
     if method == "roe_robust":
-        return roe_robust(model_depth, lidar_depth, tau=trunc or ROBUST_TAU, min_points=min_points)
+        return roe_robust(model_depth, lidar_depth, tau=trunc or ROBUST_TAU, min_points=min_points, start=start)
     if method == "roe":
-        return roe(model_depth, lidar_depth, trunc=trunc or None, min_points=min_points)
+        return roe(model_depth, lidar_depth, trunc=trunc or None, min_points=min_points, start=start)
     if method == "scale_only":
         return scale_only(model_depth, lidar_depth)
     if method == "least_squares":

@@ -58,13 +58,14 @@ All functions are vectorised over pixels.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from typing import Any
 
 import cv2
 import numpy as np
 
-from labelgen.align import AlignResult
+from labelgen.align import AlignResult, median, quartiles
 from labelgen.geometry import SparseDepth
 from labelgen.manifests.schema import METRIC_NAMES  # the metric columns, in schema order (one list)
 
@@ -215,6 +216,18 @@ def _errors(a: np.ndarray, lid: np.ndarray) -> tuple[float | None, float | None]
     return float(np.mean(np.abs(a - lid) / lid)), float(np.mean(np.maximum(a / lid, lid / a) < 1.25))
 
 
+def _takes_start(fit: FitFn) -> bool:
+    """Whether ``fit`` accepts ``start=`` (:func:`labelgen.align.fit` and its ``fitter`` partials,
+    :func:`~labelgen.align.roe`, :func:`~labelgen.align.roe_robust`; any other callable is called as
+    ``fit(d, l)``)."""
+    try:
+        params = inspect.signature(fit).parameters
+    except (TypeError, ValueError):
+        return False
+    p = params.get("start")
+    return p is not None and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+
+
 def fit_metrics(
     model_depth: np.ndarray, lidar_depth: np.ndarray, alignment: Any, fit: FitFn, splits: int = SPLITS
 ) -> dict[str, float | None]:
@@ -230,18 +243,21 @@ def fit_metrics(
     if alignment is None or alignment.degenerate or n < _MIN_FIT_PIXELS:
         return out
     s, t = float(alignment.scale), float(alignment.shift)
-    out["shift_rel"] = t / float(np.median(lid))
+    out["shift_rel"] = t / median(lid)  # median / quartiles: np.median / np.percentile, bitwise and faster
     a_fit = s * d + t
-    q_l = np.percentile(lid, [25.0, 75.0])
+    q_l = quartiles(lid)
     if q_l[1] > q_l[0]:
-        q_a = np.percentile(a_fit, [25.0, 75.0])
+        q_a = quartiles(a_fit)
         out["structure_ratio"] = float((q_a[1] - q_a[0]) / (q_l[1] - q_l[0]))
     out["far_share"] = float(np.count_nonzero(a_fit >= FAR_FACTOR * lid)) / n
     scales, abs_rels, delta1s, degenerate = [], [], [], False
+    # the whole image's scale as a warm start of each half's fit (labelgen.align.fit's ``start``: the
+    # same optimum in about half the steps), for fits that take one
+    warm = {"start": s} if _takes_start(fit) else {}
     for half in split_halves(n, splits):
         rest = np.ones(n, bool)
         rest[half] = False
-        res = fit(d[half], lid[half])
+        res = fit(d[half], lid[half], **warm)
         if res.degenerate:
             degenerate = True
             continue
@@ -280,7 +296,7 @@ def stored_fit_metrics(
     identity = AlignResult(scale=1.0, shift=0.0, points=int(a.size), residual=0.0)
     out = fit_metrics(a, lid, identity, fit)
     if out["shift_rel"] is not None:
-        out["shift_rel"] = float(shift) / float(np.median(lid))
+        out["shift_rel"] = float(shift) / median(lid)
     return out
 
 
