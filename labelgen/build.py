@@ -22,7 +22,7 @@ what to redo never constructs the model runtime.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +45,7 @@ __all__ = ["run_build", "BuildSummary", "BuildPlan", "plan_build", "selection", 
 
 @dataclass
 class BuildSummary:
-    out: Path
+    out: Path | str
     manifest: dict[str, Any]
     results: list[SceneResult]
     label_sha256: str
@@ -197,7 +197,13 @@ def run_build(
     from labelgen.depth import model_fingerprint
 
     t0 = time.perf_counter()
-    out = Path(req.out)
+    out = storage.location(req.out)
+    root_uri = str(req.root)
+    if storage.is_uri(req.root):
+        # Adapters read local files: a dataset in a bucket is mirrored into the local cache first
+        # (resumable, verified by size and ETag; docs/storage.md). The label hash does not depend on
+        # where the mirror is (data_identity hashes the index files' contents).
+        req = replace(req, root=str(storage.mirror(str(req.root), progress=show_progress)))
     adapter = scene_task.open_adapter(req)
     scenes = select_scenes(adapter, req.scenes, req.limit, req.part)
     _refuse_other_dataset(out, req)
@@ -212,14 +218,15 @@ def run_build(
         "label_config": label_config(req.config),
         "model_fingerprint": fingerprint,
         "selection": sel,
-        "root": str(req.root),
+        "root": root_uri,
         "licence": adapter.licence_for(req.root).to_dict(),  # what the labels inherit (not in the label hash)
     }
     for sub in ("shards", "verdicts", "records"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-        clean_stale_temporaries(out / sub)
+        if isinstance(out, Path):
+            (out / sub).mkdir(parents=True, exist_ok=True)
+        clean_stale_temporaries(storage.join(out, sub))
     clean_stale_temporaries(out)
-    atomic_write_bytes(out / "config.toml", dump_toml(req.config.to_dict()).encode())
+    atomic_write_bytes(storage.join(out, "config.toml"), dump_toml(req.config.to_dict()).encode())
 
     plan = plan_build(req, scenes, label_sha, label_meta)
     results: list[SceneResult] = [
@@ -243,7 +250,7 @@ def run_build(
         release_all(out)
 
 
-def _claim_scenes(out: Path, plan: BuildPlan, label_sha: str) -> list[str]:
+def _claim_scenes(out: Path | str, plan: BuildPlan, label_sha: str) -> list[str]:
     """Claim every scene to label; returns the scenes another job is labelling with the same label
     hash (dropped from the plan). A scene claimed with another label hash refuses the build."""
     conflicts, elsewhere, mine = [], [], []
@@ -265,7 +272,7 @@ def _claim_scenes(out: Path, plan: BuildPlan, label_sha: str) -> list[str]:
     return [sid for sid, _ in elsewhere]
 
 
-def _refuse_other_dataset(out: Path, req: BuildRequest) -> None:
+def _refuse_other_dataset(out: Path | str, req: BuildRequest) -> None:
     if req.overwrite:
         return
     for rec in iter_records(out):
@@ -281,7 +288,7 @@ def _run_planned(
     executor: str,
     show_progress: bool,
     executor_options: dict[str, Any] | None,
-    out: Path,
+    out: Path | str,
     plan: BuildPlan,
     results: list[SceneResult],
     notes: list[str],
@@ -340,7 +347,7 @@ def _run_planned(
     finally:
         bar.close()
         for sub in ("shards", "verdicts", "records", "."):  # what dead workers of this host left behind
-            clean_stale_temporaries(out / sub)
+            clean_stale_temporaries(storage.join(out, sub))
 
     for r in results:  # every executor's failures are recorded durably (the manifest reads records)
         if r.status == "failed":
@@ -378,6 +385,6 @@ def _job(req: BuildRequest, scene: Scene, label_meta: dict[str, Any]) -> SceneJo
     )
 
 
-def require_build_folder(out: Path) -> None:
-    if not (Path(out) / "records").is_dir():
+def require_build_folder(out: Path | str) -> None:
+    if not storage.is_dir(storage.join(storage.location(out), "records")):
         raise LabelgenError(f"{out}: not a labelgen build folder (no records/); run `labelgen build` first")

@@ -20,9 +20,9 @@ from __future__ import annotations
 import threading
 from collections import deque
 from concurrent.futures import FIRST_COMPLETED, Future, wait
-from pathlib import Path
 from typing import Any
 
+from labelgen import storage
 from labelgen.manifests.store import write_failure
 from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, build_scene_task
 
@@ -163,7 +163,7 @@ def _lost(
 
 def _failed(job: SceneJob, message: str, attempts: int, req: BuildRequest) -> SceneResult:
     try:
-        write_failure(Path(req.out), job.scene.id, message, job.label_meta.get("label_sha256"))
+        write_failure(storage.location(req.out), job.scene.id, message, job.label_meta.get("label_sha256"))
     except OSError:
         pass
     return SceneResult(job.scene.id, "failed", message=message, attempts=attempts)

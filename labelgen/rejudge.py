@@ -16,6 +16,7 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
+from labelgen import storage
 from labelgen.config import Config, config_from_dict, dump_toml, verdict_hash
 from labelgen.errors import LabelgenError
 from labelgen.filters.rules import RULES_VERSION, thresholds_for
@@ -37,16 +38,24 @@ def rules_identity() -> dict[str, Any]:
     return {"rules": list(RULES), "version": RULES_VERSION}
 
 
-def scene_columns(shard: Path) -> dict[str, list[Any]]:
-    """The key, error, alignment and metric columns of a label shard (no blob is read)."""
-    table = pq.read_table(shard, columns=list(_COLUMNS))
+def scene_columns(shard: Path | str) -> dict[str, list[Any]]:
+    """The key, error, alignment and metric columns of a label shard (no blob is read; on an object
+    store only those column chunks are fetched)."""
+    shard = storage.location(shard)
+    if isinstance(shard, Path):
+        table = pq.read_table(shard, columns=list(_COLUMNS))
+    else:
+        with storage.open_input(shard) as fh:
+            table = pq.read_table(fh, columns=list(_COLUMNS))
     return {k: table.column(k).to_pylist() for k in _COLUMNS}
 
 
-def rejudge_scene(out: Path, record: dict[str, Any], thresholds: dict[str, float], verdict_sha: str) -> dict[str, Any]:
+def rejudge_scene(
+    out: Path | str, record: dict[str, Any], thresholds: dict[str, float], verdict_sha: str
+) -> dict[str, Any]:
     """Rewrite one scene's verdicts under ``thresholds``; returns the updated record (also written)."""
-    out = Path(out)
-    shard = out / record["shard"]["path"]
+    out = storage.location(out)
+    shard = storage.join(out, record["shard"]["path"])
     cols = scene_columns(shard)
     rows = judge_columns(cols, thresholds)
     errors = [e is not None for e in cols["error"]]
@@ -56,12 +65,12 @@ def rejudge_scene(out: Path, record: dict[str, Any], thresholds: dict[str, float
     return record
 
 
-def _verdicts_current(out: Path, record: dict[str, Any], verdict_sha: str) -> bool:
+def _verdicts_current(out: Path | str, record: dict[str, Any], verdict_sha: str) -> bool:
     entry = record.get("verdicts") or {}
     return entry.get("verdict_sha256") == verdict_sha and file_matches(out, entry)
 
 
-def refilter_build(out: Path, cfg: Config, show_progress: bool = False) -> str:
+def refilter_build(out: Path | str, cfg: Config, show_progress: bool = False) -> str:
     """Re-judge every built scene of ``out`` under ``cfg.filter``; returns a one-line summary.
 
     Only ``[filter]`` is applied; other settings of ``cfg`` that differ from the build's are named
@@ -69,11 +78,11 @@ def refilter_build(out: Path, cfg: Config, show_progress: bool = False) -> str:
     """
     from tqdm import tqdm
 
-    out = Path(out)
+    out = storage.location(out)
     records = [r for r in iter_records(out) if r.get("status") == "built"]
     if not records:
         raise LabelgenError(f"{out}: no built scenes to re-judge; run `labelgen build` first (without --refilter)")
-    clean_stale_temporaries(out / "verdicts")
+    clean_stale_temporaries(storage.join(out, "verdicts"))
     rejudged = changed = 0
     ident = rules_identity()
     for rec in tqdm(records, desc="re-judging", unit="scene", disable=not show_progress, dynamic_ncols=True):
@@ -105,14 +114,14 @@ def refilter_build(out: Path, cfg: Config, show_progress: bool = False) -> str:
     return line
 
 
-def _update_config_toml(out: Path, cfg: Config) -> set[str]:
+def _update_config_toml(out: Path | str, cfg: Config) -> set[str]:
     """Write the new [filter] into OUT/config.toml (keeping the build's other sections); returns the
     sections of ``cfg`` other than [filter] that differ from the build's."""
     import tomllib
 
-    path = out / "config.toml"
+    path = storage.join(out, "config.toml")
     try:
-        built = config_from_dict(tomllib.loads(path.read_text()))
+        built = config_from_dict(tomllib.loads(storage.read_bytes(path).decode()))
     except (FileNotFoundError, ValueError):
         built = Config()
     mine, theirs = cfg.to_dict(), built.to_dict()

@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-from labelgen import adapters
+from labelgen import adapters, storage
 from labelgen.adapters import Adapter, has_option
 from labelgen.config import Config
 from labelgen.filters.rules import RULE_INPUTS, RULES, RULES_VERSION, evaluate
@@ -202,7 +201,7 @@ def build_scene_task(req: BuildRequest, job: SceneJob, progress: Any = None) -> 
             "self_masks": {name: _mask_meta(sm) for name, sm in masks.items()},
         }
         write_scene(
-            Path(req.out),
+            storage.location(req.out),
             scene.id,
             rows(),
             label_meta,
@@ -214,7 +213,7 @@ def build_scene_task(req: BuildRequest, job: SceneJob, progress: Any = None) -> 
         # SystemExit too: sys.exit() in adapter or model code must not end a worker or the build.
         message = f"{type(exc).__name__}: {exc}"
         try:
-            write_failure(Path(req.out), scene.id, message, job.label_meta.get("label_sha256"))
+            write_failure(storage.location(req.out), scene.id, message, job.label_meta.get("label_sha256"))
         except OSError:
             pass
         return SceneResult(scene.id, "failed", message=message)

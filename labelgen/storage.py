@@ -116,8 +116,10 @@ def remote_fs(uri: str) -> tuple[Any, str]:
         import fsspec
     except ImportError:
         raise _missing(uri) from None
+    # No listing cache: other jobs (and the resume checks) change the store behind this process.
+    options = {"use_listings_cache": False} if uri.split("://", 1)[0] in ("s3", "s3a") else {}
     try:
-        fs, path = fsspec.core.url_to_fs(uri)
+        fs, path = fsspec.core.url_to_fs(uri, **options)
     except ImportError:
         raise _missing(uri) from None
     except ValueError as exc:
@@ -336,11 +338,8 @@ def _unsupported(loc: str, exc: BaseException) -> ConditionalWriteUnsupported:
 
 
 def cache_dir() -> Path:
-    """labelgen's local cache: ``$LABELGEN_CACHE``, else ``$XDG_CACHE_HOME/labelgen`` (``~/.cache/labelgen``)."""
-    env = os.environ.get("LABELGEN_CACHE")
-    if env:
-        return Path(env)
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "labelgen"
+    """labelgen's local cache: ``$LABELGEN_CACHE_DIR``, default ``~/.cache/labelgen`` (as the adapters')."""
+    return Path(os.environ.get("LABELGEN_CACHE_DIR") or Path.home() / ".cache" / "labelgen")
 
 
 _MIRROR_INDEX = ".labelgen-mirror.json"

@@ -49,6 +49,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from labelgen import storage
 from labelgen.manifests.codec import CodecError, decode_depth
 from labelgen.manifests.manifest import MANIFEST_NAME
 from labelgen.manifests.schema import KEY, VERDICT_FIELDS, shard_schema, verdict_schema
@@ -78,7 +79,7 @@ class Problem:
 
 @dataclass
 class VerifyReport:
-    out: Path
+    out: Path | str
     problems: list[Problem] = field(default_factory=list)
     warnings: list[Problem] = field(default_factory=list)
     shards: int = 0
@@ -125,7 +126,7 @@ def verify_build(out: Path | str, progress: bool = False) -> VerifyReport:
     """Check the build folder ``out`` against its manifest and records; never raises for a broken build."""
     from tqdm import tqdm
 
-    out = Path(out)
+    out = storage.location(out)
     report = VerifyReport(out=out)
     manifest = _load_manifest(out, report)
     if manifest is None:
@@ -140,7 +141,7 @@ def verify_build(out: Path | str, progress: bool = False) -> VerifyReport:
         verdict_entries = []
     fix = f"re-judge with `labelgen build --out {out} --refilter`"
 
-    named: set[Path] = set()
+    named: set[Path | str] = set()
     scenes: dict[str, _Scene] = {}
     for entry in tqdm(shard_entries, desc="verify", unit="shard", disable=not progress, dynamic_ncols=True):
         scene = _check_entry(out, entry, "shards", named, report)
@@ -182,7 +183,8 @@ def verify_build(out: Path | str, progress: bool = False) -> VerifyReport:
     for folder in ("shards", "verdicts"):
         _unknown_files(out, folder, named, scenes, report)
     for folder in ("shards", "verdicts", RECORDS_DIR):
-        if (out / folder).is_dir():
+        # (an object store holds no temporaries: files are uploaded complete)
+        if isinstance(out, Path) and (out / folder).is_dir():
             for tmp in sorted((out / folder).glob(".*.tmp-*")):
                 report.warnings.append(
                     Problem(_rel(out, tmp), "temporary of an interrupted build (the next build removes it)")
@@ -193,9 +195,9 @@ def verify_build(out: Path | str, progress: bool = False) -> VerifyReport:
 # --- the manifest and its entries ---------------------------------------------------------------
 
 
-def _load_manifest(out: Path, report: VerifyReport) -> dict[str, Any] | None:
+def _load_manifest(out: Path | str, report: VerifyReport) -> dict[str, Any] | None:
     try:
-        manifest = json.loads((out / MANIFEST_NAME).read_text())
+        manifest = json.loads(storage.read_bytes(storage.join(out, MANIFEST_NAME)))
     except FileNotFoundError:
         report.problem(MANIFEST_NAME, "missing; is this a labelgen build folder? (`labelgen build` writes it)")
         return None
@@ -206,14 +208,14 @@ def _load_manifest(out: Path, report: VerifyReport) -> dict[str, Any] | None:
         report.problem(MANIFEST_NAME, "not a JSON object; rebuild it with `labelgen build`")
         return None
     try:
-        check_schema(manifest, out / MANIFEST_NAME, out=out)
+        check_schema(manifest, storage.join(out, MANIFEST_NAME), out=out)
     except FolderSchemaError as exc:
-        report.problem(MANIFEST_NAME, _strip_path(str(exc), out / MANIFEST_NAME))
+        report.problem(MANIFEST_NAME, _strip_path(str(exc), storage.join(out, MANIFEST_NAME)))
         return None
     return manifest
 
 
-def _check_entry(out: Path, entry: Any, folder: str, named: set[Path], report: VerifyReport) -> str | None:
+def _check_entry(out: Path | str, entry: Any, folder: str, named: set[Path | str], report: VerifyReport) -> str | None:
     """The scene of a manifest entry whose path is a new file of ``OUT/<folder>`` at the scene's
     name; None (with a problem) otherwise."""
     rel = str(entry.get("path", "")) if isinstance(entry, dict) else ""
@@ -225,8 +227,13 @@ def _check_entry(out: Path, entry: Any, folder: str, named: set[Path], report: V
             rel, f"manifest path is absolute or has '..' (entries name files in OUT/{folder}); refusing to read it"
         )
         return None
-    path = (out / rel).resolve()
-    if path.parent != (out / folder).resolve():
+    if isinstance(out, Path):
+        path: Path | str = (out / rel).resolve()
+        inside = path.parent == (out / folder).resolve()
+    else:  # a key: exactly <folder>/<name>
+        path = storage.join(out, rel)
+        inside = rel.startswith(f"{folder}/") and "/" not in rel[len(folder) + 1 :] and rel != f"{folder}/"
+    if not inside:
         # A manifest must not make verify (or a trainer) read files outside OUT/shards, OUT/verdicts.
         report.problem(rel, f"manifest path is not a file in OUT/{folder}; refusing to read it")
         return None
@@ -248,10 +255,10 @@ def _one_scene(scenes: Any) -> str | None:
     return scenes[0] if isinstance(scenes, list) and len(scenes) == 1 and isinstance(scenes[0], str) else None
 
 
-def _record(out: Path, scene: str, report: VerifyReport) -> dict[str, Any] | None:
+def _record(out: Path | str, scene: str, report: VerifyReport) -> dict[str, Any] | None:
     rel = f"{RECORDS_DIR}/{shard_name(scene)}.json"
     try:
-        rec = json.loads((out / rel).read_text())
+        rec = json.loads(storage.read_bytes(storage.join(out, rel)))
     except FileNotFoundError:
         report.problem(rel, f"missing: the manifest lists scene {scene!r} but it has no record (re-run the build)")
         return None
@@ -280,13 +287,14 @@ def _compare_record(
             )
 
 
-def _check_file(out: Path, rel: str, entry: dict[str, Any], report: VerifyReport) -> bool:
+def _check_file(out: Path | str, rel: str, entry: dict[str, Any], report: VerifyReport) -> bool:
     """Size and sha256 of a listed file; False when it is missing."""
-    path = out / rel
-    if not path.is_file():
+    path = storage.join(out, rel)
+    st = storage.stat(path)
+    if st is None:
         report.problem(rel, "missing: named in the manifest but not on disk (re-run the build to resume it)")
         return False
-    size = path.stat().st_size
+    size = st.size
     if "bytes" in entry and size != entry["bytes"]:
         report.problem(rel, f"size is {size} bytes, the manifest recorded {entry['bytes']} (truncated?)")
     if "sha256" in entry:
@@ -298,11 +306,16 @@ def _check_file(out: Path, rel: str, entry: dict[str, Any], report: VerifyReport
     return True
 
 
-def _open(out: Path, rel: str, kind: str, scene: str, report: VerifyReport) -> pq.ParquetFile | None:
+def _parquet(path: Path | str) -> pq.ParquetFile:
+    """A Parquet file, local or an object (read with ranged GETs; the handle closes with the object)."""
+    return pq.ParquetFile(path if isinstance(path, Path) else storage.open_input(path))
+
+
+def _open(out: Path | str, rel: str, kind: str, scene: str, report: VerifyReport) -> pq.ParquetFile | None:
     """Open a listed Parquet file and check its labelgen metadata (version, kind, scene)."""
-    path = out / rel
+    path = storage.join(out, rel)
     try:
-        pf = pq.ParquetFile(path)
+        pf = _parquet(path)
     except Exception as exc:  # noqa: BLE001 - any reader failure is a verification finding
         report.problem(rel, f"does not open as Parquet ({_why(exc)})")
         return None
@@ -357,7 +370,7 @@ def _schema_problems(rel: str, actual: pa.Schema, expected: pa.Schema, report: V
 # --- shards -------------------------------------------------------------------------------------
 
 
-def _verify_shard(out: Path, info: _Scene, entry: dict[str, Any], report: VerifyReport) -> None:
+def _verify_shard(out: Path | str, info: _Scene, entry: dict[str, Any], report: VerifyReport) -> None:
     rel = info.shard_rel
     rec = info.record
     if rec is not None:
@@ -470,7 +483,7 @@ def _verify_blobs(
 
 
 def _verify_verdicts(
-    out: Path, info: _Scene, entry: dict[str, Any], manifest_vsha: Any, fix: str, report: VerifyReport
+    out: Path | str, info: _Scene, entry: dict[str, Any], manifest_vsha: Any, fix: str, report: VerifyReport
 ) -> None:
     rel = entry["path"]
     rec = info.record
@@ -596,7 +609,7 @@ def _verify_totals(manifest: dict[str, Any], scenes: dict[str, _Scene], report: 
             report.problem(MANIFEST_NAME, f"{key} {got} differ from the sums over the verdict tables {want}")
 
 
-def _verify_hashes(out: Path, manifest: dict[str, Any], scenes: dict[str, _Scene], report: VerifyReport) -> None:
+def _verify_hashes(out: Path | str, manifest: dict[str, Any], scenes: dict[str, _Scene], report: VerifyReport) -> None:
     """The manifest's label hash is that of its shards, and its thresholds those the verdict tables
     judged with under its verdict hash (the per-table verdict hashes are checked above)."""
     rewrite = f"rewrite the manifest from the records with `labelgen manifest {out}`"
@@ -636,24 +649,25 @@ def _verify_hashes(out: Path, manifest: dict[str, Any], scenes: dict[str, _Scene
         )
 
 
-def _verify_records(out: Path, manifest: dict[str, Any], scenes: dict[str, _Scene], report: VerifyReport) -> None:
+def _verify_records(out: Path | str, manifest: dict[str, Any], scenes: dict[str, _Scene], report: VerifyReport) -> None:
     """Every record is reflected in the manifest (built scenes listed, failed scenes in failed_scenes)."""
-    folder = out / RECORDS_DIR
-    if not folder.is_dir():
+    folder = storage.join(out, RECORDS_DIR)
+    if not storage.is_dir(folder):
         report.problem(RECORDS_DIR, "missing: a build folder of this schema has OUT/records (re-run the build)")
         return
     failed = {f.get("scene") for f in manifest.get("failed_scenes") or [] if isinstance(f, dict)}
     recorded_failed: set[str] = set()
-    for path in sorted(folder.glob("*.json")):
+    for name in storage.list_names(folder, ".json", hidden=True):
+        path = storage.join(folder, name)
         rel = _rel(out, path)
         try:
-            rec = json.loads(path.read_text())
+            rec = json.loads(storage.read_bytes(path))
         except (OSError, ValueError) as exc:
-            if path.stem not in {shard_name(s) for s in scenes}:  # else already reported
+            if name[: -len(".json")] not in {shard_name(s) for s in scenes}:  # else already reported
                 report.problem(rel, f"unreadable JSON ({exc}); delete it and re-run the build to redo the scene")
             continue
         scene = rec.get("scene") if isinstance(rec, dict) else None
-        if not isinstance(scene, str) or path.name != f"{shard_name(scene)}.json":
+        if not isinstance(scene, str) or name != f"{shard_name(scene)}.json":
             report.problem(rel, "not a labelgen scene record (or not at its scene's name); delete it and re-run")
             continue
         if rec.get("status") == "built":
@@ -668,18 +682,21 @@ def _verify_records(out: Path, manifest: dict[str, Any], scenes: dict[str, _Scen
             report.problem(MANIFEST_NAME, f"failed scene {scene!r} has no failed record in {RECORDS_DIR}/")
 
 
-def _unknown_files(out: Path, folder: str, named: set[Path], scenes: dict[str, _Scene], report: VerifyReport) -> None:
-    base = out / folder
-    if not base.is_dir():
+def _unknown_files(
+    out: Path | str, folder: str, named: set[Path | str], scenes: dict[str, _Scene], report: VerifyReport
+) -> None:
+    base = storage.join(out, folder)
+    if not storage.is_dir(base):
         if folder == "verdicts" and scenes:
             report.problem(folder, "missing: a build folder of this schema has OUT/verdicts (re-run the build)")
         return
-    for extra in sorted(base.glob("*.parquet")):
-        if extra.resolve() in named:
+    for name in storage.list_names(base, ".parquet", hidden=True):
+        extra = storage.join(base, name)
+        if (extra.resolve() if isinstance(extra, Path) else extra) in named:
             continue
         what = "unknown shard" if folder == "shards" else "unknown verdict table"
         try:
-            meta = _meta(pq.ParquetFile(extra))
+            meta = _meta(_parquet(extra))
         except Exception as exc:  # noqa: BLE001 - a foreign or broken file is a finding, not a crash
             why = f"not a readable Parquet file ({type(exc).__name__})"
         else:
@@ -701,14 +718,14 @@ def _unknown_files(out: Path, folder: str, named: set[Path], scenes: dict[str, _
 # --- helpers ------------------------------------------------------------------------------------
 
 
-def _rel(out: Path, path: Path) -> str:
+def _rel(out: Path | str, path: Path | str) -> str:
     try:
-        return str(path.relative_to(out))
+        return str(path.relative_to(out)) if isinstance(path, Path) else storage.relative(path, out)
     except ValueError:
         return str(path)
 
 
-def _strip_path(message: str, path: Path) -> str:
+def _strip_path(message: str, path: Path | str) -> str:
     """``check_schema``'s message without its leading ``<path>: `` (a Problem names the file)."""
     prefix = f"{path}: "
     return message[len(prefix) :] if message.startswith(prefix) else message

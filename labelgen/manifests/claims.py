@@ -15,12 +15,12 @@ liveness test never crosses hosts.
 from __future__ import annotations
 
 import json
-import os
 import secrets
 import time
 from pathlib import Path
 from typing import Any
 
+from labelgen import storage
 from labelgen.manifests.shards import _WRITER, _dead_local_writer, shard_name
 
 __all__ = ["claim", "release", "release_all", "live_claim", "writer_id", "CLAIMS_DIR", "STALE_CLAIM_AGE_S"]
@@ -36,69 +36,61 @@ def writer_id() -> str:
     return _ID
 
 
-def _path(out: Path, scene: str) -> Path:
-    return Path(out) / CLAIMS_DIR / f"{shard_name(scene)}.json"
+def _path(out: Path | str, scene: str) -> Path | str:
+    return storage.join(storage.location(out), CLAIMS_DIR, f"{shard_name(scene)}.json")
 
 
-def live_claim(out: Path, scene: str) -> dict[str, Any] | None:
+def _read(path: Path | str) -> dict[str, Any] | None:
+    try:
+        data = json.loads(storage.read_bytes(path))
+    except (FileNotFoundError, NotADirectoryError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def live_claim(out: Path | str, scene: str) -> dict[str, Any] | None:
     """The live claim of another writer on ``scene``, or ``None``."""
     path = _path(out, scene)
-    try:
-        data = json.loads(path.read_text())
-        age = time.time() - path.stat().st_mtime
-    except (FileNotFoundError, ValueError):
+    data = _read(path)
+    st = storage.stat(path) if data is not None else None
+    if data is None or st is None or data.get("writer") == _ID:
         return None
-    if not isinstance(data, dict) or data.get("writer") == _ID:
-        return None
+    age = time.time() - (st.mtime_ns or 0) / 1e9
     writer = str(data.get("writer", ""))
     if age > STALE_CLAIM_AGE_S or _dead_local_writer(writer.rsplit("-", 1)[0]):
         return None
     return data
 
 
-def claim(out: Path, scene: str, label_sha256: str) -> bool:
-    """Claim ``scene`` for this writer; ``False`` if another live writer holds it."""
+def claim(out: Path | str, scene: str, label_sha256: str) -> bool:
+    """Claim ``scene`` for this writer; ``False`` if another live writer holds it. An exclusive
+    create (``O_CREAT|O_EXCL``; a conditional PUT on an object store, see :mod:`labelgen.storage`)."""
     path = _path(out, scene)
-    path.parent.mkdir(parents=True, exist_ok=True)
     body = json.dumps({"scene": scene, "writer": _ID, "label_sha256": label_sha256, "since": time.time()}).encode()
     for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            if live_claim(out, scene) is not None:
-                return False
-            try:
-                data = json.loads(path.read_text())
-            except (FileNotFoundError, ValueError):
-                data = {}
-            if data.get("writer") == _ID:
-                return True
-            path.unlink(missing_ok=True)  # a stale or dead writer's claim
-            continue
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(body)
-        return True
+        if storage.create_if_absent(path, body):
+            return True
+        if live_claim(out, scene) is not None:
+            return False
+        data = _read(path) or {}
+        if data.get("writer") == _ID:
+            return True
+        storage.delete(path)  # a stale or dead writer's claim
     return False
 
 
-def release(out: Path, scene: str) -> None:
+def release(out: Path | str, scene: str) -> None:
     """Remove this writer's claim on ``scene`` (another writer's claim is left alone)."""
     path = _path(out, scene)
-    try:
-        data = json.loads(path.read_text())
-    except (FileNotFoundError, ValueError):
-        return
-    if data.get("writer") == _ID:
-        path.unlink(missing_ok=True)
+    data = _read(path)
+    if data is not None and data.get("writer") == _ID:
+        storage.delete(path)
 
 
-def release_all(out: Path) -> None:
-    folder = Path(out) / CLAIMS_DIR
-    if not folder.is_dir():
-        return
-    for path in folder.glob("*.json"):
-        try:
-            if json.loads(path.read_text()).get("writer") == _ID:
-                path.unlink(missing_ok=True)
-        except (FileNotFoundError, ValueError):
-            continue
+def release_all(out: Path | str) -> None:
+    folder = storage.join(storage.location(out), CLAIMS_DIR)
+    for name in storage.list_names(folder, ".json"):
+        path = storage.join(folder, name)
+        data = _read(path)
+        if data is not None and data.get("writer") == _ID:
+            storage.delete(path)

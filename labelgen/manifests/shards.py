@@ -10,6 +10,12 @@ random id), fsynced, and renamed: a file that exists under its final name is com
 sha256 of a Parquet file is computed from the bytes as they are written (not by reading the file
 back), so what a record says about a file is what the writer wrote.
 
+A destination may also be an object-store URI (``s3://bucket/prefix/shards/x.parquet``, see
+:mod:`labelgen.storage`): the file is then written the same way into a local staging folder
+(``<cache>/staging``, same writer-unique temporary names, same fault points), and uploaded in one
+PUT in place of the rename; an object becomes visible only complete, so no temporary object is ever
+created in the store, and the staging file is removed once the upload succeeded.
+
 Parquet key-value metadata (key ``labelgen``) records the schema version, the codec of each depth
 blob column (``codecs``), units, labelgen version, the scene and the hash that decides resumes
 (label hash for shards, verdict hash for verdict tables), so a folder can be understood from its
@@ -33,7 +39,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from labelgen import __version__
+from labelgen import __version__, storage
 from labelgen.errors import BuildFolderError
 from labelgen.faults import fault_point
 from labelgen.manifests.codec import CODEC_IDS, DEFAULT_CODEC, canonical_codec, codec_units
@@ -93,28 +99,39 @@ def shard_name(scene: str) -> str:
     return safe
 
 
-def shard_path(out: Path, scene: str) -> Path:
-    """``OUT/shards/<shard_name(scene)>.parquet``."""
-    return Path(out) / "shards" / f"{shard_name(scene)}.parquet"
+def shard_path(out: Path | str, scene: str) -> Path | str:
+    """``OUT/shards/<shard_name(scene)>.parquet`` (a URI when ``out`` is one)."""
+    return storage.join(storage.location(out), "shards", f"{shard_name(scene)}.parquet")
 
 
-def verdict_path(out: Path, scene: str) -> Path:
-    """``OUT/verdicts/<shard_name(scene)>.parquet``."""
-    return Path(out) / "verdicts" / f"{shard_name(scene)}.parquet"
+def verdict_path(out: Path | str, scene: str) -> Path | str:
+    """``OUT/verdicts/<shard_name(scene)>.parquet`` (a URI when ``out`` is one)."""
+    return storage.join(storage.location(out), "verdicts", f"{shard_name(scene)}.parquet")
 
 
-def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
+def file_sha256(path: Path | str, chunk: int = 1 << 20) -> str:
+    """sha256 of a file's bytes (a local file or an object, streamed)."""
     h = hashlib.sha256()
-    with open(path, "rb") as fh:
+    with storage.open_input(storage.location(path)) as fh:
         while block := fh.read(chunk):
             h.update(block)
     return h.hexdigest()
 
 
-def temp_name(path: Path) -> Path:
-    """A temporary name beside ``path``, unique to this writer: ``.<name>.tmp-<host>-<pid>-<random>``."""
+def temp_name(path: Path | str) -> Path:
+    """A temporary name beside ``path``, unique to this writer: ``.<name>.tmp-<host>-<pid>-<random>``.
+    For a URI, the temporary is in the local staging folder (:func:`staging_dir`)."""
+    if storage.is_uri(path):
+        return staging_dir() / f".{storage.name_of(str(path))}.tmp-{_WRITER}-{secrets.token_hex(4)}"
     path = Path(path)
     return path.with_name(f".{path.name}.tmp-{_WRITER}-{secrets.token_hex(4)}")
+
+
+def staging_dir() -> Path:
+    """Where files bound for an object store are built before their upload: ``<cache>/staging``."""
+    folder = storage.cache_dir() / "staging"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -132,22 +149,26 @@ def _fsync_dir(folder: Path) -> None:
 
 @dataclass(frozen=True)
 class WrittenFile:
-    """What a writer knows about the file it just wrote."""
+    """What a writer knows about the file it just wrote (``etag``: the object's, on an object store)."""
 
-    path: Path
+    path: Path | str
     rows: int
     bytes: int
     sha256: str
-    mtime_ns: int
+    mtime_ns: int | None
+    etag: str | None = None
 
-    def record(self, out: Path) -> dict[str, Any]:
-        return {
-            "path": self.path.relative_to(out).as_posix(),
+    def record(self, out: Path | str) -> dict[str, Any]:
+        entry = {
+            "path": storage.relative(self.path, storage.location(out)),
             "rows": self.rows,
             "bytes": self.bytes,
             "sha256": self.sha256,
             "mtime_ns": self.mtime_ns,
         }
+        if self.etag is not None:
+            entry["etag"] = self.etag
+        return entry
 
 
 class _HashingFile:
@@ -193,24 +214,30 @@ class _HashingFile:
             self.closed = True
 
 
-def _finish(tmp: Path, path: Path, fault: str = "rename") -> int:
+def _finish(tmp: Path, path: Path | str, fault: str = "rename") -> storage.Stat:
+    """Put the complete temporary in place: a rename (local) or one upload (object store)."""
     fault_point(fault)
+    if storage.is_uri(path):
+        return storage.upload(tmp, str(path))
     os.replace(tmp, path)
     _fsync_dir(path.parent)
-    return os.stat(path).st_mtime_ns
+    st = os.stat(path)
+    return storage.Stat(size=st.st_size, mtime_ns=st.st_mtime_ns)
 
 
 def write_parquet_atomic(
-    path: Path, schema: pa.Schema, tables: Iterable[pa.Table], fault: str = "rename"
+    path: Path | str, schema: pa.Schema, tables: Iterable[pa.Table], fault: str = "rename"
 ) -> WrittenFile:
-    """Write ``tables`` (one row group each) to ``path`` via a writer-unique temporary, fsync, rename.
+    """Write ``tables`` (one row group each) to ``path`` via a writer-unique temporary, fsync, rename
+    (for a URI: upload of the complete temporary).
 
-    Returns what was written (rows, bytes, sha256 of the bytes as written, mtime). On any exception
-    (including ``KeyboardInterrupt``) nothing is left behind: neither ``path`` (unless it existed
-    before, untouched) nor the temporary.
+    Returns what was written (rows, bytes, sha256 of the bytes as written, mtime, ETag). On any
+    exception (including ``KeyboardInterrupt``) nothing is left behind: neither ``path`` (unless it
+    existed before, untouched) nor the temporary.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = storage.location(path)
+    if isinstance(path, Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_name(path)
     n = 0
     sink = _HashingFile(tmp)
@@ -229,18 +256,26 @@ def write_parquet_atomic(
             fault_point("fsync")
         digest = sink.fsync_close()
         size = sink.size
-        mtime = _finish(tmp, path, fault)
+        st = _finish(tmp, path, fault)
     finally:
         sink.close()
         if tmp.exists():
             tmp.unlink()
-    return WrittenFile(path=path, rows=n, bytes=size, sha256=digest, mtime_ns=mtime)
+    return WrittenFile(path=path, rows=n, bytes=size, sha256=digest, mtime_ns=st.mtime_ns, etag=st.etag)
 
 
-def atomic_write_bytes(path: Path, data: bytes, fault: str | None = None) -> WrittenFile:
-    """Write ``data`` to ``path`` atomically (writer-unique temporary, fsync, rename, dir fsync).
-    ``fault`` names the fault points ``<fault>_temp`` and ``<fault>_rename`` (crash tests)."""
-    path = Path(path)
+def atomic_write_bytes(path: Path | str, data: bytes, fault: str | None = None) -> WrittenFile:
+    """Write ``data`` to ``path`` atomically (writer-unique temporary, fsync, rename, dir fsync; for
+    a URI one PUT of the complete bytes). ``fault`` names the fault points ``<fault>_temp`` and
+    ``<fault>_rename`` (crash tests)."""
+    path = storage.location(path)
+    digest = hashlib.sha256(data).hexdigest()
+    if not isinstance(path, Path):
+        if fault:
+            fault_point(f"{fault}_temp")
+            fault_point(f"{fault}_rename")
+        st = storage.put_bytes(path, data)
+        return WrittenFile(path=path, rows=0, bytes=len(data), sha256=digest, mtime_ns=st.mtime_ns, etag=st.etag)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_name(path)
     try:
@@ -250,11 +285,11 @@ def atomic_write_bytes(path: Path, data: bytes, fault: str | None = None) -> Wri
             if fault:
                 fault_point(f"{fault}_temp")
             os.fsync(fh.fileno())
-        mtime = _finish(tmp, path, f"{fault}_rename" if fault else "")
+        st = _finish(tmp, path, f"{fault}_rename" if fault else "")
     finally:
         if tmp.exists():
             tmp.unlink()
-    return WrittenFile(path=path, rows=0, bytes=len(data), sha256=hashlib.sha256(data).hexdigest(), mtime_ns=mtime)
+    return WrittenFile(path=path, rows=0, bytes=len(data), sha256=digest, mtime_ns=st.mtime_ns)
 
 
 def _with_meta(schema: pa.Schema, meta: dict[str, Any]) -> pa.Schema:
@@ -269,7 +304,7 @@ def shard_codecs(meta: dict[str, Any]) -> dict[str, str]:
 
 
 def write_shard(
-    path: Path,
+    path: Path | str,
     rows: Iterable[dict[str, Any]],
     meta: dict[str, Any],
     row_group_rows: int = 24,
@@ -323,7 +358,7 @@ def write_shard(
 _VERDICT_ROW_FIELDS = tuple(c.name for c in VERDICT_COLUMNS)
 
 
-def write_verdicts(path: Path, rows: Iterable[dict[str, Any]], meta: dict[str, Any]) -> WrittenFile:
+def write_verdicts(path: Path | str, rows: Iterable[dict[str, Any]], meta: dict[str, Any]) -> WrittenFile:
     """Write one scene's verdict table (key + accepted, reasons, patterns) atomically."""
     rows = list(rows)
     for row in rows:
@@ -339,21 +374,24 @@ def _table(rows: list[dict[str, Any]], schema: pa.Schema) -> pa.Table:
 
 @dataclass
 class ShardInfo:
-    path: Path
+    path: Path | str
     meta: dict[str, Any]
     rows: int
 
 
-def read_shard_info(path: Path) -> ShardInfo:
+def read_shard_info(path: Path | str) -> ShardInfo:
     """The labelgen metadata and row count of a shard or verdict table (reads only the footer)."""
+    path = storage.location(path)
     try:
-        pf = pq.ParquetFile(path)
+        with storage.open_input(path) as fh:
+            pf = pq.ParquetFile(fh)
+            schema, num_rows = pf.schema_arrow, pf.metadata.num_rows
     except (OSError, pa.ArrowException) as exc:
         raise BuildFolderError(f"{path}: not a readable Parquet file ({exc})") from None
-    raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
+    raw = (schema.metadata or {}).get(META_KEY)
     if raw is None:
         raise BuildFolderError(f"{path}: not a labelgen shard (no 'labelgen' key in the Parquet metadata)")
-    return ShardInfo(path=Path(path), meta=json.loads(raw), rows=pf.metadata.num_rows)
+    return ShardInfo(path=path, meta=json.loads(raw), rows=num_rows)
 
 
 def _writer_of(tmp: Path) -> str | None:
@@ -377,13 +415,15 @@ def _dead_local_writer(writer: str | None) -> bool:
     return False
 
 
-def clean_stale_temporaries(folder: Path, max_age_s: float = STALE_TEMP_AGE_S, all_writers: bool = False) -> int:
+def clean_stale_temporaries(folder: Path | str, max_age_s: float = STALE_TEMP_AGE_S, all_writers: bool = False) -> int:
     """Remove temporaries of this writer (host and process), of dead processes of this host, and
     of other writers only when older than ``max_age_s`` (or all of them with ``all_writers``, as
     ``labelgen clean`` does); returns how many were removed. Writers on other hosts (a shared
-    filesystem) are never tested for liveness: only their age counts."""
+    filesystem) are never tested for liveness: only their age counts. An object-store folder holds
+    no temporaries (nothing is uploaded before it is complete): the local staging folder is cleaned
+    by the same rules instead."""
     n = 0
-    folder = Path(folder)
+    folder = staging_dir() if storage.is_uri(folder) else Path(folder)
     if not folder.is_dir():
         return 0
     now = time.time()

@@ -14,6 +14,9 @@ Layout (see ``docs/schema.md``)::
 
 A record is written last, after the files it describes are complete, so a scene is done exactly
 when its record exists and matches its files. ``name`` is :func:`shard_name` of the scene id.
+
+``out`` may be a local folder or an object-store URI (:mod:`labelgen.storage`); on a store, a
+record's file entries carry the object's ETag, which stands in for the mtime when files are matched.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from labelgen import __version__
+from labelgen import __version__, storage
 from labelgen.errors import LabelgenError
 from labelgen.manifests.records import SchemaError
 from labelgen.manifests.schema import (
@@ -76,35 +79,36 @@ class FolderSchemaError(LabelgenError, ValueError):
     """The folder was written by another schema version; the message names the upgrade command."""
 
 
-def record_path(out: Path, scene: str) -> Path:
-    return Path(out) / RECORDS_DIR / f"{shard_name(scene)}.json"
+def record_path(out: Path | str, scene: str) -> Path | str:
+    return storage.join(storage.location(out), RECORDS_DIR, f"{shard_name(scene)}.json")
 
 
-def write_record(out: Path, record: dict[str, Any]) -> Path:
+def write_record(out: Path | str, record: dict[str, Any]) -> Path | str:
     """Write a scene record atomically (``OUT/records/<name>.json``)."""
     path = record_path(out, record["scene"])
     atomic_write_bytes(path, (json.dumps(record, indent=1, sort_keys=True) + "\n").encode(), fault="record")
     return path
 
 
-def read_record(out: Path, scene: str) -> dict[str, Any] | None:
+def read_record(out: Path | str, scene: str) -> dict[str, Any] | None:
     """The record of ``scene``, or ``None`` when there is none (or it is unreadable)."""
     try:
-        rec = json.loads(record_path(out, scene).read_text())
-    except (FileNotFoundError, ValueError):
+        rec = json.loads(storage.read_bytes(record_path(out, scene)))
+    except (FileNotFoundError, NotADirectoryError, ValueError):
         return None
     return rec if isinstance(rec, dict) and rec.get("scene") == scene else None
 
 
-def iter_records(out: Path) -> Iterator[dict[str, Any]]:
+def iter_records(out: Path | str) -> Iterator[dict[str, Any]]:
     """Every readable record of the folder, sorted by file name. An unreadable record raises
     :class:`LabelgenError` naming it (it is never silently dropped)."""
-    folder = Path(out) / RECORDS_DIR
-    if not folder.is_dir():
-        return
-    for path in sorted(folder.glob("*.json")):
+    folder = storage.join(storage.location(out), RECORDS_DIR)
+    for name in storage.list_names(folder, ".json"):
+        path = storage.join(folder, name)
         try:
-            rec = json.loads(path.read_text())
+            rec = json.loads(storage.read_bytes(path))
+        except FileNotFoundError:  # removed since the listing (e.g. by `labelgen clean`)
+            continue
         except ValueError as exc:
             raise LabelgenError(
                 f"{path}: scene record is not valid JSON ({exc}); delete it and re-run the build to redo the scene"
@@ -114,15 +118,27 @@ def iter_records(out: Path) -> Iterator[dict[str, Any]]:
         yield rec
 
 
-def file_matches(out: Path, entry: dict[str, Any] | None) -> bool:
-    """Whether the file a record entry describes exists with the recorded size and mtime."""
+def file_matches(out: Path | str, entry: dict[str, Any] | None) -> bool:
+    """Whether the file a record entry describes exists with the recorded size and mtime (on an
+    object store: size and ETag, where the entry has one)."""
     if not entry:
         return False
+    out = storage.location(out)
+    if isinstance(out, Path):
+        try:
+            st = os.stat(out / entry["path"])
+        except (OSError, KeyError):
+            return False
+        return st.st_size == entry.get("bytes") and st.st_mtime_ns == entry.get("mtime_ns")
     try:
-        st = os.stat(Path(out) / entry["path"])
-    except (OSError, KeyError):
+        sst = storage.stat(storage.join(out, entry["path"]))
+    except KeyError:
         return False
-    return st.st_size == entry.get("bytes") and st.st_mtime_ns == entry.get("mtime_ns")
+    if sst is None or sst.size != entry.get("bytes"):
+        return False
+    if entry.get("etag") is not None:
+        return sst.etag == entry["etag"]
+    return sst.mtime_ns == entry.get("mtime_ns")
 
 
 def verdict_summary(rows: Iterable[dict[str, Any]], errors: Iterable[bool]) -> dict[str, Any]:
@@ -149,14 +165,14 @@ def verdict_summary(rows: Iterable[dict[str, Any]], errors: Iterable[bool]) -> d
 
 
 def write_scene_verdicts(
-    out: Path,
+    out: Path | str,
     scene: str,
     verdict_rows: list[dict[str, Any]],
     errors: list[bool],
     verdict_meta: dict[str, Any],
 ) -> dict[str, Any]:
     """Write ``OUT/verdicts/<name>.parquet``; returns the record's ``verdicts`` entry."""
-    out = Path(out)
+    out = storage.location(out)
     written = write_verdicts(verdict_path(out, scene), verdict_rows, {**verdict_meta, "scene": scene})
     return {
         **written.record(out),
@@ -171,7 +187,7 @@ _JUDGE_COLUMNS = (*KEY, "error", "scale", "shift", "points", "residual", "degene
 
 
 def write_scene(
-    out: Path,
+    out: Path | str,
     scene: str,
     rows: Iterable[dict[str, Any]],
     label_meta: dict[str, Any],
@@ -187,7 +203,7 @@ def write_scene(
     alignment and metric columns; without it, each row also carries ``accepted``, ``reasons`` and
     ``patterns`` (popped before the label row is written). Returns the record.
     """
-    out = Path(out)
+    out = storage.location(out)
     columns: dict[str, list[Any]] = {k: [] for k in _JUDGE_COLUMNS}
     given: list[dict[str, Any]] = []
 
@@ -226,7 +242,7 @@ def write_scene(
     return record
 
 
-def write_failure(out: Path, scene: str, message: str, label_sha256: str | None, **extra: Any) -> dict[str, Any]:
+def write_failure(out: Path | str, scene: str, message: str, label_sha256: str | None, **extra: Any) -> dict[str, Any]:
     """Record that ``scene`` failed (durably, so every job's failures reach the final manifest).
     Files of an earlier successful build of the scene are left as they are but no longer count."""
     record = {
@@ -245,7 +261,7 @@ def write_failure(out: Path, scene: str, message: str, label_sha256: str | None,
 # --- reading ---------------------------------------------------------------------------------
 
 
-def check_schema(meta: dict[str, Any], path: Path, out: Path | None = None) -> None:
+def check_schema(meta: dict[str, Any], path: Path | str, out: Path | str | None = None) -> None:
     """Refuse a file of another schema version with a message naming the upgrade command.
 
     ``out`` is the build folder the message names; by default the folder above ``path``'s
@@ -253,8 +269,8 @@ def check_schema(meta: dict[str, Any], path: Path, out: Path | None = None) -> N
     version = meta.get("schema_version")
     if version in READABLE_SCHEMA_VERSIONS:
         return
-    path = Path(path)
-    out = path.parent.parent if out is None else Path(out)
+    path = storage.location(path)
+    out = storage.parent_of(storage.parent_of(path)) if out is None else storage.location(out)
     if isinstance(version, int) and version < SCHEMA_VERSION:
         raise FolderSchemaError(
             f"{path}: written with labelgen schema version {version}, this labelgen reads version {SCHEMA_VERSION}; "
@@ -266,9 +282,13 @@ def check_schema(meta: dict[str, Any], path: Path, out: Path | None = None) -> N
     )
 
 
-def _verdict_columns_for(label: pa.Table, vpath: Path) -> dict[str, pa.Array]:
+def _verdict_columns_for(label: pa.Table, vpath: Path | str) -> dict[str, pa.Array]:
     """The verdict columns of one scene, aligned row by row with its label table."""
-    vt = pq.read_table(vpath)
+    if isinstance(vpath, Path):
+        vt = pq.read_table(vpath)
+    else:
+        with storage.open_input(vpath) as fh:
+            vt = pq.read_table(fh)
     n = label.num_rows
     if vt.num_rows != n:
         raise LabelgenError(
@@ -288,10 +308,17 @@ def _verdict_columns_for(label: pa.Table, vpath: Path) -> dict[str, pa.Array]:
     return {k: vt.column(k).take(pa.array(take)) for k in VERDICT_FIELDS}
 
 
-def read_scene(out: Path, shard: Path, columns: Iterable[str] | None = None) -> pa.Table:
+def read_scene(out: Path | str, shard: Path | str, columns: Iterable[str] | None = None) -> pa.Table:
     """One scene's rows: the requested label columns plus any of ``accepted``, ``reasons``,
     ``patterns`` (joined from its verdict table). ``columns=None`` reads everything."""
-    shard = Path(shard)
+    shard = storage.location(shard)
+    if not isinstance(shard, Path):
+        with storage.open_input(shard) as fh:
+            return _read_scene(storage.location(out), shard, pq.ParquetFile(fh), columns)
+    return _read_scene(storage.location(out), shard, pq.ParquetFile(shard), columns)
+
+
+def _read_scene(out: Path | str, shard: Path | str, pf: pq.ParquetFile, columns: Iterable[str] | None) -> pa.Table:
     cols = list(LABEL_FIELDS + VERDICT_FIELDS) if columns is None else list(columns)
     unknown = [c for c in cols if c not in LABEL_FIELDS and c not in VERDICT_FIELDS]
     if unknown:
@@ -299,7 +326,6 @@ def read_scene(out: Path, shard: Path, columns: Iterable[str] | None = None) -> 
     want_verdict = [c for c in cols if c in VERDICT_FIELDS]
     label_cols = [c for c in cols if c in LABEL_FIELDS]
     read_cols = list(dict.fromkeys(label_cols + (list(KEY) if want_verdict else [])))
-    pf = pq.ParquetFile(shard)
     meta = json.loads((pf.schema_arrow.metadata or {}).get(META_KEY, b"{}"))
     check_schema(meta, shard)
     table = pf.read(columns=[c for c in read_cols if c in pf.schema_arrow.names])
@@ -311,8 +337,8 @@ def read_scene(out: Path, shard: Path, columns: Iterable[str] | None = None) -> 
                 raise LabelgenError(f"{shard}: required column {name!r} is missing; not a labelgen shard")
             table = table.append_column(pa.field(name, col.type), pa.nulls(table.num_rows, col.type))
     if want_verdict:
-        vpath = Path(out) / "verdicts" / shard.name
-        if not vpath.exists():
+        vpath = storage.join(out, "verdicts", storage.name_of(shard))
+        if not storage.exists(vpath):
             raise LabelgenError(
                 f"{vpath}: missing verdict table for {shard.name}; re-judge with `labelgen build --out {out} --refilter`"
             )
@@ -322,10 +348,15 @@ def read_scene(out: Path, shard: Path, columns: Iterable[str] | None = None) -> 
     return table.select(cols)
 
 
-def read_build(out: Path, columns: Iterable[str] | None = None, shards: Iterable[Path] | None = None) -> pa.Table:
+def read_build(
+    out: Path | str, columns: Iterable[str] | None = None, shards: Iterable[Path | str] | None = None
+) -> pa.Table:
     """All rows of a build folder (label columns joined with the current verdicts), shard by shard."""
-    out = Path(out)
-    paths = sorted((out / "shards").glob("*.parquet")) if shards is None else list(shards)
+    out = storage.location(out)
+    if shards is None:
+        paths = [storage.join(out, "shards", n) for n in storage.list_names(storage.join(out, "shards"), ".parquet")]
+    else:
+        paths = list(shards)
     cols = None if columns is None else list(columns)
     tables = [read_scene(out, p, cols) for p in paths]
     if not tables:
