@@ -360,9 +360,9 @@ def _walk(uri: str) -> Iterator[tuple[str, Stat]]:
             yield rel, _remote_stat(info)
 
 
-def mirror(uri: str, dest: Path | None = None, progress: bool = True) -> Path:
-    """A local copy of every object below ``uri`` (a dataset root), for adapters that read local
-    files; returns its folder (default ``cache_dir()/roots/<sha256 of the URI>[:16]``).
+def mirror(uri: str, dest: Path | None = None, progress: bool = True, kind: str = "roots") -> Path:
+    """A local copy of every object below ``uri`` (a dataset root, or a build for the audit), for
+    code that reads local files; returns its folder (default ``cache_dir()/<kind>/<sha256 of the URI>[:16]``).
 
     Each file is downloaded to a writer-unique temporary and renamed, and its size and ETag are
     recorded in ``.labelgen-mirror.json``: a file already present with the size and ETag the store
@@ -375,7 +375,7 @@ def mirror(uri: str, dest: Path | None = None, progress: bool = True) -> Path:
 
     uri = str(location(uri))
     if dest is None:
-        dest = cache_dir() / "roots" / hashlib.sha256(uri.encode()).hexdigest()[:16]
+        dest = cache_dir() / kind / hashlib.sha256(uri.encode()).hexdigest()[:16]
     dest.mkdir(parents=True, exist_ok=True)
     index_path = dest / _MIRROR_INDEX
     try:

@@ -47,6 +47,12 @@ def audit(out: str, examples: int, by: str, quiet: bool) -> None:
     """Write a failure-pattern report to OUT/audit/index.html and print a summary (OUT: a build folder)."""
     from labelgen.audit.report import run_audit
 
+    if is_uri(out):
+        # The audit reads local files: a build in a bucket is mirrored into the cache first (resumable,
+        # by size and ETag) and the report is written there (docs/storage.md).
+        from labelgen.storage import mirror
+
+        out = mirror(out, progress=not quiet, kind="outs")
     result = run_audit(Path(out), examples=examples, by=by, progress=not quiet)
     click.echo(result.summary)
 
