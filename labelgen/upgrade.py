@@ -319,6 +319,11 @@ def upgrade_scene_metrics(out: Path, rec: dict[str, Any], thresholds: dict[str, 
     """Recompute one scene's new metrics from its stored blobs, rewrite its shard (other columns
     copied), re-judge it under ``thresholds`` (default: those its verdicts were judged with, the keys
     added since at their packaged defaults) and write its record. Returns the new record."""
+    if isinstance(out, str) and "://" in out:
+        raise LabelgenError(
+            f"{out}: scene {rec.get('scene')!r} has metrics of an older labelgen; upgrading them in an object store "
+            "is not supported: copy the build to a local folder, run `labelgen upgrade` there and upload it back"
+        )
     out = Path(out)
     path = out / rec["shard"]["path"]
     meta = read_shard_info(path).meta
