@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from labelgen import storage
 from labelgen.errors import LabelgenError
 from labelgen.manifests.store import file_matches, read_record
 from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, build_scene_task
@@ -174,7 +175,7 @@ def _run(ray, req, todo, bar, num_actors, max_attempts, gpus_per_actor, cpus_per
 
     progress = ProgressActor.remote()
     retryable = retryable_errors()
-    out = Path(req.out)
+    out = storage.location(req.out)  # a folder or an s3:// URI
 
     def new_actor():
         actor = SceneWorker.options(**options).remote(req)
@@ -284,7 +285,7 @@ def _drain(ray, progress, bar) -> None:
         bar.update(n)
 
 
-def _is_done(out: Path, rec: dict | None, label_sha: str | None) -> bool:
+def _is_done(out: Path | str, rec: dict | None, label_sha: str | None) -> bool:
     return bool(
         rec
         and rec.get("status") == "built"
@@ -294,11 +295,11 @@ def _is_done(out: Path, rec: dict | None, label_sha: str | None) -> bool:
     )
 
 
-def _remove_temporaries(out: Path, pid: int | None, host: str | None) -> None:
+def _remove_temporaries(out: Path | str, pid: int | None, host: str | None) -> None:
     """Delete the half-written temporaries a dead actor left (temporaries are named by host and pid)."""
     import re
 
-    if pid is None:
+    if pid is None or not isinstance(out, Path):  # an object store holds no temporaries (staging is node-local)
         return
     writer = f"{re.sub(r'[^A-Za-z0-9-]', '-', host or '')[:32]}-{pid}-"
     for sub in ("shards", "verdicts", "records"):
