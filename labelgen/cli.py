@@ -53,7 +53,10 @@ class _Workers(click.ParamType):
             self.fail(f"{value!r} is not a number of workers: give a whole number >= 1, or auto", param, ctx)
         if n < 1:
             self.fail(
-                f"{value!r}: at least 1 worker is needed (or auto: one per CPU core, {_cpu_cores()} here)", param, ctx
+                f"{value!r} is not a number of workers >= 1: at least one worker process is needed "
+                f"(or auto: one per CPU core, {_cpu_cores()} here)",
+                param,
+                ctx,
             )
         return n
 

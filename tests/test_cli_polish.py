@@ -140,7 +140,11 @@ def test_build_device_gpu_is_a_usage_error_naming_the_choices(tmp_path):
 @pytest.mark.parametrize("command", ["demo", "build"])
 @pytest.mark.parametrize(
     "given, message",
-    [("0", "'0': at least 1 worker is needed"), ("-2", "at least 1 worker"), ("two", "'two' is not a number")],
+    [
+        ("0", "'0' is not a number of workers >= 1: at least one worker process is needed"),
+        ("-2", "'-2' is not a number of workers >= 1"),
+        ("two", "'two' is not a number of workers: give a whole number >= 1, or auto"),
+    ],
 )
 def test_workers_below_one_or_not_a_number_is_a_usage_error(command, given, message, tmp_path):
     result = CliRunner().invoke(cli, [command, "--out", str(tmp_path / "o"), "--workers", given])
@@ -155,7 +159,7 @@ def test_workers_takes_a_number_or_auto():
     assert WORKERS.convert("3", None, None) == 3
     assert WORKERS.convert(" 1 ", None, None) == 1
     assert WORKERS.convert("auto", None, None) == max(1, len(os.sched_getaffinity(0)))
-    with pytest.raises(click.BadParameter, match="at least 1 worker"):
+    with pytest.raises(click.BadParameter, match="at least one worker process"):
         WORKERS.convert(0, None, None)  # a programmatic default is checked too
 
 
