@@ -573,3 +573,70 @@ def roe_plain_kernel(d, l, w, zero_rel, descent_rel, s_start):
 def wmedian_kernel(x, w):
     """Index of the lower weighted median of ``x`` (float64, weights >= 0): :func:`_wmedian_select`."""
     return _wmedian_select(x, w, np.empty(x.size, np.int64))
+
+
+# --------------------------------------------------------------------------------------------------
+# PNG-16 rows with the Paeth filter (labelgen.manifests.codec's fast PNG writer)
+
+
+@numba.njit(inline="always")
+def _paeth(a, b, c):
+    p = a + b - c
+    pa = abs(p - a)
+    pb = abs(p - b)
+    pc = abs(p - c)
+    return a if (pa <= pb and pa <= pc) else (b if pb <= pc else c)
+
+
+@numba.njit(inline="always")
+def _paeth_row(cur, up, out_row, w):
+    """Filter type 4 over one row of big-endian 16-bit samples (``up`` the previous row, zeros for the first)."""
+    out_row[0] = 4
+    v = cur[0]
+    b = up[0]
+    out_row[1] = ((v >> 8) - _paeth(0, b >> 8, 0)) & 255
+    out_row[2] = ((v & 255) - _paeth(0, b & 255, 0)) & 255
+    for x in range(1, w):
+        v = cur[x]
+        a = cur[x - 1]
+        b = up[x]
+        c = up[x - 1]
+        out_row[1 + 2 * x] = ((v >> 8) - _paeth(a >> 8, b >> 8, c >> 8)) & 255
+        out_row[2 + 2 * x] = ((v & 255) - _paeth(a & 255, b & 255, c & 255)) & 255
+
+
+@numba.njit(cache=True, nogil=True)
+def png16_paeth_rows(q):
+    """(H, W) uint16 -> the (H, 1 + 2 W) uint8 filtered scanlines of a 16-bit grey PNG: each row is
+    filter type 4 (Paeth, PNG spec 9.4) over the big-endian bytes (bytes per pixel 2: the predictor
+    of a pixel's high byte uses the high bytes of its left, upper and upper-left neighbours, the low
+    byte the low bytes), what any PNG decoder undoes exactly."""
+    h, w = q.shape
+    out = np.empty((h, 1 + 2 * w), np.uint8)
+    cur = np.zeros(w, np.int32)
+    up = np.zeros(w, np.int32)
+    for y in range(h):
+        for x in range(w):
+            cur[x] = q[y, x]
+        _paeth_row(cur, up, out[y], w)
+        cur, up = up, cur
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def png16_paeth_depth(depth, scale):
+    """:func:`png16_paeth_rows` of the quantised depth ``round(depth * scale)`` (float32 arithmetic,
+    0 where the rounded value is not in 0..65535 or NaN), without the uint16 image: exactly
+    ``png16_paeth_rows(labelgen.manifests.codec.quantise_depth256(depth))`` for ``scale = 256``."""
+    h, w = depth.shape
+    out = np.empty((h, 1 + 2 * w), np.uint8)
+    cur = np.zeros(w, np.int32)
+    up = np.zeros(w, np.int32)
+    sc = np.float32(scale)
+    for y in range(h):
+        for x in range(w):
+            r = np.rint(depth[y, x] * sc)
+            cur[x] = np.int32(r) if (r >= 0 and r <= 65535) else 0
+        _paeth_row(cur, up, out[y], w)
+        cur, up = up, cur
+    return out

@@ -42,11 +42,13 @@ from __future__ import annotations
 
 import math
 import struct
+import zlib
 from typing import Any
 
 import cv2
 import numpy as np
 
+from labelgen import _kernels
 from labelgen.errors import CodecError
 from labelgen.manifests.sparse_codec import SPARSE_CODEC, decode_sparse_dense, encode_sparse_dense
 
@@ -97,6 +99,9 @@ LERC_MAGIC = b"LGlnlrc\x00"
 LERC_LOG_ERROR = 5e-4  # max error of ln(depth): relative error <= exp(5e-4) - 1 = 0.05 %
 _LOG16_STEPS = 65534  # q in 1..65535
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# Who writes the dense PNG-16 images: "fast" (labelgen's own writer, Paeth rows + libdeflate, used when
+# imagecodecs is installed) or "opencv" (cv2.imencode, always available). Both write the same pixels.
+PNG_WRITER = "fast"
 _JXL_CONTAINER = b"\x00\x00\x00\x0cJXL \r\n\x87\n"
 
 # (max absolute error in metres, max relative error) against the float depth that was encoded.
@@ -191,7 +196,43 @@ def _valid(depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return d, (q >= 1) & (q <= 65535)
 
 
+def _libdeflate() -> Any:
+    """imagecodecs' libdeflate encoder when installed (the fast PNG writer's compressor), else None."""
+    global _DEFLATE
+    if _DEFLATE is None:
+        try:
+            from imagecodecs import deflate_encode
+        except ImportError:
+            deflate_encode = False
+        _DEFLATE = deflate_encode
+    return _DEFLATE or None
+
+
+_DEFLATE: Any = None
+
+
+def _png_chunk(tag: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(tag)))
+
+
+def _png16_fast(q: np.ndarray, deflate: Any, rows: np.ndarray | None = None) -> bytes:
+    """A 16-bit grey PNG of ``q`` written here: every row Paeth-filtered (a numba pass), the scanlines
+    compressed by libdeflate at level 1 (a zlib stream). The same pixels as OpenCV's PNG (any PNG
+    reader decodes both to the same uint16 image); measured on 1600x900 depth labels ~2.5x faster
+    than OpenCV's zlib level 1 with adaptive filters, and a few percent smaller."""
+    h, w = q.shape
+    if rows is None:
+        rows = _kernels.png16_paeth_rows(np.ascontiguousarray(q, dtype=np.uint16))
+    ihdr = struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0)  # 16-bit grey, deflate, adaptive filters, no interlace
+    idat = bytes(deflate(rows, level=1))
+    return _PNG_MAGIC + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", idat) + _png_chunk(b"IEND", b"")
+
+
 def _png_encode(img: np.ndarray, sparse: bool) -> bytes:
+    if not sparse and img.dtype == np.uint16 and img.ndim == 2 and img.size and PNG_WRITER == "fast":
+        deflate = _libdeflate()
+        if deflate is not None:
+            return _png16_fast(img, deflate)
     # zlib's RLE strategy at level 1: on real 1600x900 labels ~3.5x faster than the default
     # (level 6: 86 ms -> 25 ms) for ~2% more bytes; any PNG decoder reads it.
     params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
@@ -217,7 +258,12 @@ def encode_depth_png16(depth_m: np.ndarray, sparse: bool = False) -> bytes:
     ``sparse=True`` for mostly-empty images (projected LiDAR): PNG's per-row prediction filters
     buy nothing there, and skipping them is ~2.7x faster at the same size.
     """
-    return _png_encode(quantise_depth256(depth_m), sparse)
+    d = np.asarray(depth_m)
+    if not sparse and d.ndim == 2 and d.size and PNG_WRITER == "fast" and d.dtype == np.float32:
+        deflate = _libdeflate()
+        if deflate is not None:  # quantised and filtered in one pass (the same values)
+            return _png16_fast(d, deflate, _kernels.png16_paeth_depth(np.ascontiguousarray(d), DEPTH_SCALE))
+    return _png_encode(quantise_depth256(d), sparse)
 
 
 def decode_depth_png16(blob: bytes) -> np.ndarray:
