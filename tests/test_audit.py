@@ -108,17 +108,21 @@ def test_find_thresholds_reads_flat_and_per_dataset_tables():
     assert find_thresholds({}, "nuscenes") == {}
 
 
-def test_audit_decodes_depth_only_for_the_worst_examples(build, tmp_path, monkeypatch):
+def test_audit_decodes_depth_only_for_the_rows_with_pictures(build, tmp_path, monkeypatch):
     out = tmp_path / "labels"
     shutil.copytree(build, out)
     calls = []
     real = ins.decode_depth
     monkeypatch.setattr(ins, "decode_depth", lambda b: calls.append(1) or real(b))
-    run_audit(out, examples=0, progress=False)
+    run_audit(out, examples=0, progress=False, pictures_rejected=0, pictures_accepted=0)
     assert calls == []  # histograms, sensitivity and tables come from the scalar columns
-    run_audit(out, examples=1, progress=False)
+    run_audit(out, examples=1, progress=False, pictures_rejected=0, pictures_accepted=0)
     n_patterns = len(json.loads((out / "manifest.json").read_text())["patterns"])
     assert 0 < len(calls) <= 2 * n_patterns  # depth + lidar_depth of one example per pattern
+    calls.clear()
+    run_audit(out, examples=0, progress=False, pictures_rejected=2, pictures_accepted=1)
+    assert len(calls) == 2 * 3  # the two most severe rejected rows and one accepted row
+    assert len(list((out / "audit" / "img").glob("row*_depth.webp"))) == 3
 
 
 def test_audit_of_an_old_build_without_metric_columns_still_works(build, tmp_path):

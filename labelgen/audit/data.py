@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,7 +46,10 @@ __all__ = [
     "SensitivityPanel",
     "SensitivityPlot",
     "Example",
+    "PictureRef",
+    "iter_pictures",
     "SCALAR_COLUMNS",
+    "TABLE_COLUMNS",
     "PATTERN_NAMES",
     "not_applicable_rows",
 ]
@@ -56,6 +60,14 @@ SCALAR_COLUMNS = [
     "scale", "shift", "points", "residual", "degenerate", "mask_source", *METRICS,
     "accepted", "reasons", "patterns", "error",
 ]  # fmt: skip
+# The columns of the report's table of every row (``verdict``: accepted, rejected or error).
+TABLE_COLUMNS = [
+    "dataset", "scene", "camera", "frame", "verdict", "rules", "patterns", *METRICS,
+    "scale", "shift", "points", "residual", "mask_source", "image_path", "error",
+]  # fmt: skip
+# Rows that get pictures by default: the worst rejected rows and evenly spaced accepted ones.
+PICTURES_REJECTED = 100
+PICTURES_ACCEPTED = 20
 # Metrics drawn on a log axis when they span a wide range.
 _LOG_METRICS = ("sharpness", "lidar_points")
 ERROR_CAP = 0.5
@@ -322,6 +334,9 @@ class Histogram:
     log: bool
     lines: list[tuple[str, str, float, str]]
     several_datasets: bool
+    # the finite values of the accepted and of the rejected rows (error rows are in neither)
+    accepted: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    rejected: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass
@@ -359,10 +374,23 @@ class Example:
     severity: float
     image: np.ndarray | None
     image_note: str | None
+    index: int = -1  # the row's position in the report's table (AuditContext.table_rows)
 
     @property
     def scalars(self) -> dict[str, Any]:
         return {k: self.row.get(k) for k in SCALAR_COLUMNS}
+
+
+@dataclass
+class PictureRef:
+    """A row that gets pictures: its position in the table, its label shard and row number there,
+    the dataset root (for the camera image) and why it was picked (``worst``, ``rejected``, ``accepted``)."""
+
+    index: int
+    shard: Path
+    row: int
+    root: str | None
+    why: str
 
 
 @dataclass
@@ -395,6 +423,11 @@ class AuditContext:
     not_applicable: list[dict[str, Any]] = field(default_factory=list)
     error_cap: float = ERROR_CAP
     t0: float = field(default_factory=time.perf_counter)
+    # every row of the build, one list per row in TABLE_COLUMNS order (JSON-ready: NaN -> None)
+    table_columns: list[str] = field(default_factory=lambda: list(TABLE_COLUMNS))
+    table_rows: list[list[Any]] = field(default_factory=list)
+    pictures: list[PictureRef] = field(default_factory=list)  # the rows that get pictures, in table order
+    picture_policy: dict[str, int] = field(default_factory=dict)  # rejected, accepted: the caps used
 
     @property
     def by_rows(self) -> list[dict[str, Any]]:
@@ -424,18 +457,22 @@ def _histograms(table: pa.Table, thr_by_ds: dict[str, dict[str, float]]) -> list
             keys_of[r.metric] = (r.threshold_keys, "--")
     for s in SIGNALS_TABLE:
         keys_of[s.metric] = (s.threshold_keys, ":")
+    _, acc, rej = _verdict_masks(table)
     out = []
     for name in METRICS:
         values = _num(table, name)
         keys, style = keys_of.get(name, ((), "--"))
+        fin = np.isfinite(values)
         out.append(
             Histogram(
                 metric=name,
-                values=values[np.isfinite(values)],
-                missing=int((~np.isfinite(values)).sum()),
+                values=values[fin],
+                missing=int((~fin).sum()),
                 log=name in _LOG_METRICS,
                 lines=_threshold_lines(keys, thr_by_ds, style),
                 several_datasets=len(thr_by_ds) > 1,
+                accepted=values[fin & acc],
+                rejected=values[fin & rej],
             )
         )
     return out
@@ -559,13 +596,16 @@ def _alignment(table: pa.Table, thr_by_ds: dict[str, dict[str, float]]) -> dict[
     for r in RULES_TABLE:
         if r.metric in ("scale", "shift"):
             values = _num(table, r.metric)
+            fin = np.isfinite(values)
             out[r.metric] = Histogram(
                 metric=r.metric,
-                values=values[np.isfinite(values)],
-                missing=int((~np.isfinite(values)).sum()),
+                values=values[fin],
+                missing=int((~fin).sum()),
                 log=False,
                 lines=_threshold_lines(r.threshold_keys, thr_by_ds, "--"),
                 several_datasets=len(thr_by_ds) > 1,
+                accepted=values[fin & acc],
+                rejected=values[fin & rej],
             )
     out.update(points=_num(table, "points"), residual=_num(table, "residual"), accepted=acc, rejected=rej)
     return out
@@ -623,13 +663,12 @@ def _worst(table: pa.Table, sev: np.ndarray, n: int) -> list[int]:
 
 
 def _examples(
-    table: pa.Table, metas: list[dict[str, Any]], thr_by_ds: dict[str, dict[str, float]], n: int, progress: bool
+    table: pa.Table, metas: list[dict[str, Any]], sev: dict[str, np.ndarray], n: int, progress: bool
 ) -> dict[str, list[Example]]:
     from tqdm import tqdm
 
     from labelgen.audit.inspect import row_image
 
-    sev = _severity(table, thr_by_ds)
     picks = {p: _worst(table, sev[p], n) for p in PATTERN_NAMES}
     shard_ids = table.column("_shard").to_numpy()
     row_ids = table.column("_row").to_numpy()
@@ -648,16 +687,101 @@ def _examples(
         scalars = {k: v for k, v in table.slice(idx, 1).to_pylist()[0].items() if not k.startswith("_")}
         row = {**full[(s, r)], **scalars}
         image, why = row_image(row, metas[s].get("root"))
-        result.setdefault(p, []).append(Example(p, rank, row, float(sev[p][idx]), image, why))
+        result.setdefault(p, []).append(Example(p, rank, row, float(sev[p][idx]), image, why, index=idx))
     return result
 
 
-def build_context(out: Path | str, examples: int = 3, by: str = "camera", progress: bool = False) -> AuditContext:
+def _table_rows(table: pa.Table) -> list[list[Any]]:
+    """Every row in :data:`TABLE_COLUMNS` order, JSON-ready (floats to 5 significant digits, NaN -> None)."""
+    err, acc, _ = _verdict_masks(table)
+    verdict = np.where(err, "error", np.where(acc, "accepted", "rejected")).tolist()
+    source = {"frame": "frame_index", "rules": "reasons"}
+
+    def floats(name: str) -> list[Any]:
+        return [float(f"{v:.5g}") if math.isfinite(v) else None for v in _num(table, name).tolist()]
+
+    numeric = {*METRICS, "scale", "shift", "points", "residual"}
+    cols = []
+    for c in TABLE_COLUMNS:
+        if c == "verdict":
+            cols.append(verdict)
+        elif c in ("rules", "patterns"):
+            cols.append(_lists(table, source.get(c, c)))
+        elif c in numeric:
+            cols.append(floats(c))
+        else:
+            cols.append(table.column(source.get(c, c)).to_pylist())
+    return [list(r) for r in zip(*cols)] if table.num_rows else []
+
+
+def _picture_rows(
+    table: pa.Table,
+    metas: list[dict[str, Any]],
+    sev: dict[str, np.ndarray],
+    examples: dict[str, list[Example]],
+    rejected: int,
+    accepted: int,
+) -> list[PictureRef]:
+    """The rows that get pictures: every worst example, the ``rejected`` most severe rejected rows
+    (all of them when there are fewer), ``accepted`` accepted rows evenly spaced over the build."""
+    _, acc, rej = _verdict_masks(table)
+    why: dict[int, str] = {ex.index: "worst" for items in examples.values() for ex in items}
+    worst = np.full(table.num_rows, -np.inf)
+    for v in sev.values():
+        worst = np.fmax(worst, np.where(np.isnan(v), -np.inf, v))
+    rej_idx = np.nonzero(rej)[0]
+    if rej_idx.size and rejected > 0:
+        res = np.nan_to_num(_num(table, "residual")[rej_idx], nan=-np.inf)
+        for i in rej_idx[np.lexsort((rej_idx, -res, -worst[rej_idx]))[:rejected]]:
+            why.setdefault(int(i), "rejected")
+    acc_idx = np.nonzero(acc)[0]
+    if acc_idx.size and accepted > 0:
+        take = np.unique(np.rint(np.linspace(0, acc_idx.size - 1, min(accepted, acc_idx.size))).astype(int))
+        for i in acc_idx[take]:
+            why.setdefault(int(i), "accepted")
+    shard_ids = table.column("_shard").to_numpy()
+    row_ids = table.column("_row").to_numpy()
+    return [
+        PictureRef(i, Path(metas[shard_ids[i]]["_path"]), int(row_ids[i]), metas[shard_ids[i]].get("root"), w)
+        for i, w in sorted(why.items())
+    ]
+
+
+def iter_pictures(ctx: AuditContext, refs: list[PictureRef] | None = None) -> Iterator[Example]:
+    """Yield an :class:`Example` (full row with blobs, camera image) for each picture row of
+    ``ctx`` (or ``refs``), reading one shard's row groups at a time."""
+    from labelgen.audit.inspect import row_image
+
+    refs = ctx.pictures if refs is None else refs
+    cols = ctx.table_columns
+    by_shard: dict[Path, list[PictureRef]] = {}
+    for ref in refs:
+        by_shard.setdefault(ref.shard, []).append(ref)
+    for shard, items in by_shard.items():
+        full = read_full_rows(shard, [r.row for r in items])
+        for ref in items:
+            scalars = dict(zip(cols, ctx.table_rows[ref.index]))
+            row = {**full[ref.row], "reasons": scalars["rules"], "patterns": scalars["patterns"]}
+            row["accepted"] = scalars["verdict"] == "accepted"
+            image, note = row_image(row, ref.root)
+            yield Example(ref.why, 0, row, math.nan, image, note, index=ref.index)
+
+
+def build_context(
+    out: Path | str,
+    examples: int = 3,
+    by: str = "camera",
+    progress: bool = False,
+    pictures_rejected: int = PICTURES_REJECTED,
+    pictures_accepted: int = PICTURES_ACCEPTED,
+) -> AuditContext:
     """Read the build in ``out`` and aggregate everything the report shows.
 
     ``by`` (``camera``, ``scene`` or ``dataset``) picks the breakdown shown first; per-camera and
     per-scene tables are always computed. ``examples``: worst examples per pattern (0: none, and no
-    depth blob is decoded).
+    depth blob is decoded here). ``pictures_rejected`` / ``pictures_accepted``: how many of the
+    most severe rejected rows and of the (evenly spaced) accepted rows get pictures besides the
+    examples (:attr:`AuditContext.pictures`; nothing is decoded for them here).
     """
     if by not in ("camera", "scene", "dataset"):
         raise ValueError(f"--by must be camera, scene or dataset, not {by!r}")
@@ -687,7 +811,9 @@ def build_context(out: Path | str, examples: int = 3, by: str = "camera", progre
     order = [by] + [g for g in ("camera", "scene") if g != by]
     groups = [(g, _group_rows(table, g, rules)) for g in order]
     sens_plots, sens_rows = _sensitivities(table, thr_by_ds)
-    ex = _examples(table, metas, thr_by_ds, max(0, int(examples)), progress) if examples > 0 else {}
+    sev = _severity(table, thr_by_ds)
+    ex = _examples(table, metas, sev, max(0, int(examples)), progress) if examples > 0 else {}
+    n_rej, n_acc = max(0, int(pictures_rejected)), max(0, int(pictures_accepted))
     err_mask = table.column("error").is_valid().to_numpy(zero_copy_only=False)
     error_rows = (
         table.filter(pa.array(err_mask)).select(["scene", "frame_index", "camera", "image_path", "error"]).to_pylist()
@@ -718,4 +844,7 @@ def build_context(out: Path | str, examples: int = 3, by: str = "camera", progre
         error_rows=error_rows,
         not_applicable=_not_applicable(table),
         t0=t0,
+        table_rows=_table_rows(table),
+        pictures=_picture_rows(table, metas, sev, ex, n_rej, n_acc),
+        picture_policy={"rejected": n_rej, "accepted": n_acc},
     )

@@ -1,8 +1,15 @@
-"""Audit figures: matplotlib plots and example overlays of an :class:`~labelgen.audit.data.AuditContext`
-as PNG bytes (nothing is written here).
+"""Audit figures: matplotlib plots (PNG bytes) and example overlays of an
+:class:`~labelgen.audit.data.AuditContext` (WebP or JPEG bytes for the report, PNG on request);
+nothing is written here.
 
-Public: :func:`histogram_png`, :func:`sensitivity_png`, :func:`alignment_pngs`, :func:`example_pngs`,
-:func:`figure`, :func:`to_png`.
+Public: :func:`histogram_png`, :func:`sensitivity_png`, :func:`alignment_pngs`, :func:`example_pictures`,
+:func:`example_pngs`, :func:`encode_picture`, :func:`figure`, :func:`to_png`, ``PICTURE_EXT``,
+``PICTURE_QUALITY``, ``THUMB_WIDTH``.
+
+Histograms stack the accepted (blue) and rejected (red) rows' values on the same bins, with the
+threshold lines on top. The report's pictures are lossy WebP (``PICTURE_EXT``, quality
+``PICTURE_QUALITY``, about 15-30 KB a 480 px panel; PNG was ten times that); the PNG variant
+(:func:`example_pngs`) keeps every pixel's colour exact for tests and ``labelgen inspect``.
 
 matplotlib is used without pyplot (no global backend state): each figure gets its own Agg canvas.
 """
@@ -17,10 +24,25 @@ import numpy as np
 
 from labelgen.audit.data import AuditContext, Example, Histogram, SensitivityPlot
 
-__all__ = ["figure", "to_png", "histogram_png", "sensitivity_png", "alignment_pngs", "example_pngs"]
+__all__ = [
+    "figure",
+    "to_png",
+    "histogram_png",
+    "sensitivity_png",
+    "alignment_pngs",
+    "example_pictures",
+    "example_pngs",
+    "encode_picture",
+    "PICTURE_EXT",
+    "PICTURE_QUALITY",
+    "THUMB_WIDTH",
+]
 
 THUMB_WIDTH = 480
-_COLOURS = ["#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"]
+PICTURE_EXT = ".webp"
+PICTURE_QUALITY = 80
+_ACCEPTED, _REJECTED = "#4c78a8", "#e45756"
+_COLOURS = ["#111111", "#9467bd", "#8c564b", "#e377c2", "#17becf"]
 
 
 def figure(w: float = 5.0, h: float = 3.2) -> Any:
@@ -51,10 +73,15 @@ def _thr_lines(ax: Any, h: Histogram) -> None:
         ax.axvline(value, color=colour, ls=style, lw=1.5, label=label)
 
 
-def _hist(ax: Any, values: np.ndarray, log: bool = False) -> None:
-    v = values[np.isfinite(values)]
-    if log:
-        v = v[v > 0]
+def _finite(values: np.ndarray, log: bool) -> np.ndarray:
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    return v[v > 0] if log else v
+
+
+def _hist(ax: Any, values: np.ndarray, log: bool = False, split: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+    """Histogram of ``values``; with ``split`` = (accepted, rejected) values, the two stacked on the same bins."""
+    v = _finite(values, log)
     if v.size == 0:
         ax.text(0.5, 0.5, "no values", ha="center", va="center", transform=ax.transAxes)
         return
@@ -62,15 +89,29 @@ def _hist(ax: Any, values: np.ndarray, log: bool = False) -> None:
         bins: Any = np.geomspace(v.min(), v.max() * 1.0001, 50)
         ax.set_xscale("log")
     else:
-        bins = 50
-    ax.hist(v, bins=bins, color="#4c78a8", alpha=0.85)
+        lo, hi = float(v.min()), float(v.max())
+        bins = np.linspace(lo, hi if hi > lo else lo + 1e-9, 51)
+    if split is None:
+        ax.hist(v, bins=bins, color=_ACCEPTED, alpha=0.85)
+        return
+    acc, rej = (_finite(x, log) for x in split)
+    ax.hist(
+        [acc, rej],
+        bins=bins,
+        stacked=True,
+        color=[_ACCEPTED, _REJECTED],
+        alpha=0.9,
+        label=[f"accepted ({acc.size})", f"rejected ({rej.size})"],
+    )
 
 
 def histogram_png(h: Histogram, title: str | None = None) -> bytes:
-    """A metric's histogram with its threshold lines (dashed: reject, dotted: attribution)."""
+    """A metric's histogram, accepted and rejected rows stacked, with its threshold lines (dashed:
+    reject, dotted: attribution)."""
     fig = figure()
     ax = fig.add_subplot(111)
-    _hist(ax, h.values, log=h.log)
+    split = (h.accepted, h.rejected) if h.accepted.size + h.rejected.size else None
+    _hist(ax, h.values, log=h.log, split=split)
     _thr_lines(ax, h)
     ax.set_title(title or (f"{h.metric}" + (f"  ({h.missing} missing)" if h.missing else "")))
     ax.set_ylabel("images")
@@ -111,7 +152,7 @@ def alignment_pngs(ctx: AuditContext) -> dict[str, bytes]:
     ax = fig.add_subplot(111)
     pts, res = al["points"], al["residual"]
     ok = np.isfinite(pts) & np.isfinite(res) & (pts > 0)
-    for m, colour, label in ((al["accepted"], "#4c78a8", "accepted"), (al["rejected"], "#d62728", "rejected")):
+    for m, colour, label in ((al["accepted"], _ACCEPTED, "accepted"), (al["rejected"], _REJECTED, "rejected")):
         sel = ok & m
         if sel.any():
             ax.scatter(pts[sel], res[sel], s=6, alpha=0.6, color=colour, label=f"{label} ({int(sel.sum())})")
@@ -126,8 +167,21 @@ def alignment_pngs(ctx: AuditContext) -> dict[str, bytes]:
     return out
 
 
-def example_pngs(ex: Example, max_width: int = THUMB_WIDTH) -> tuple[dict[str, bytes], dict[str, Any]]:
-    """The four overlay panels of an example (image, LiDAR, depth, error) as PNGs, and their legend.
+def encode_picture(rgb: np.ndarray, ext: str = PICTURE_EXT, quality: int = PICTURE_QUALITY) -> bytes:
+    """An RGB uint8 picture as ``.webp`` / ``.jpg`` (lossy, ``quality`` 1-100) or ``.png`` bytes."""
+    params = {".webp": [cv2.IMWRITE_WEBP_QUALITY, quality], ".jpg": [cv2.IMWRITE_JPEG_QUALITY, quality], ".png": []}
+    if ext not in params:
+        raise ValueError(f"picture format must be one of {', '.join(params)}, not {ext!r}")
+    ok, buf = cv2.imencode(ext, np.ascontiguousarray(np.asarray(rgb, np.uint8)[..., ::-1]), params[ext])
+    if not ok:
+        raise ValueError(f"cannot encode a {rgb.shape} picture as {ext}")
+    return buf.tobytes()
+
+
+def example_pictures(
+    ex: Example, max_width: int = THUMB_WIDTH, ext: str = PICTURE_EXT, quality: int = PICTURE_QUALITY
+) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """The four overlay panels of an example (image, LiDAR, depth, error) encoded as ``ext``, and their legend.
 
     The panels are :func:`labelgen.audit.inspect.overlay_panels`: at most ``max_width`` wide, with
     a colour bar below the LiDAR and depth panels (metres, :mod:`labelgen.audit.colormap`; magenta =
@@ -141,8 +195,13 @@ def example_pngs(ex: Example, max_width: int = THUMB_WIDTH) -> tuple[dict[str, b
     overlays, legend = render_overlays(ex.row, ex.image, dot_radius=max(1, round(1.5 * w / max_width)))
     out = {}
     for kind, img in overlay_panels(overlays, legend, max_width, pad_image=True).items():  # with colour bars
-        ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
-        if not ok:
-            raise InspectError(f"cannot encode the {kind} overlay of {ex.row.get('image_path')} as PNG")
-        out[kind] = buf.tobytes()
+        try:
+            out[kind] = encode_picture(img, ext, quality)
+        except ValueError as exc:
+            raise InspectError(f"the {kind} overlay of {ex.row.get('image_path')}: {exc}") from None
     return out, legend
+
+
+def example_pngs(ex: Example, max_width: int = THUMB_WIDTH) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """:func:`example_pictures` as lossless PNGs (every pixel keeps its exact map colour)."""
+    return example_pictures(ex, max_width, ".png")
