@@ -205,7 +205,7 @@ def inspect_cmd(
 def _list_scenes(out: str, hint: str | None = None) -> None:
     from labelgen.audit.listing import format_scene_table, scene_counts
 
-    scenes = scene_counts(Path(out))
+    scenes = scene_counts(location(out))
     click.echo(format_scene_table(scenes))
     if hint and scenes:
         click.echo(hint)
@@ -218,11 +218,12 @@ Example:
   labelgen ls /labels/nuscenes-mini
 """,
 )
-@click.argument("out", type=click.Path(file_okay=False, exists=True))
+@click.argument("out", type=_Location(file_okay=False, exists=True))
 def ls(out: str) -> None:
     """List the scenes of OUT: rows, accepted, rejected, errors.
 
     One line per scene of the build folder OUT and a total line (a failed scene shows its error).
-    Read from the scene records (or the manifest): no shard is opened, so it is quick on any build.
+    Read from the scene records (or the manifest): no shard is opened, so it is quick on any build,
+    local or in object storage (s3://bucket/prefix).
     """
     _list_scenes(out)

@@ -5,15 +5,16 @@ Public: :func:`scene_counts`, :func:`format_scene_table`, :class:`SceneCounts`.
 The counts come from the per-scene records (``OUT/records/*.json``, which carry each scene's rows
 and current verdict counts), or, for a folder without records, from ``OUT/manifest.json``: no
 shard or verdict table is opened, so listing costs a few kilobytes whatever the size of the build.
+``out`` may be a local folder or an object-store URI (``s3://bucket/prefix``, :mod:`labelgen.storage`).
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
+from labelgen import storage
 from labelgen.errors import BuildFolderError
 from labelgen.manifests.store import RECORDS_DIR, check_schema, iter_records, record_path
 
@@ -34,10 +35,11 @@ class SceneCounts:
     failed: str | None = None
 
 
-def _not_a_build(out: Path) -> BuildFolderError:
+def _not_a_build(out: storage.Location) -> BuildFolderError:
     hint = "give the --out folder of a `labelgen build`"
-    if (out / "labels" / "manifest.json").is_file() or (out / "labels" / RECORDS_DIR).is_dir():
-        hint = f"did you mean {out / 'labels'} (the labels of a `labelgen demo`)?"
+    labels = storage.join(out, "labels")
+    if storage.exists(storage.join(labels, "manifest.json")) or storage.is_dir(storage.join(labels, RECORDS_DIR)):
+        hint = f"did you mean {labels} (the labels of a `labelgen demo`)?"
     return BuildFolderError(f"{out}: not a labelgen build folder (no {RECORDS_DIR}/ or manifest.json); {hint}")
 
 
@@ -54,27 +56,27 @@ def _from_record(rec: dict[str, Any]) -> SceneCounts:
     )
 
 
-def scene_counts(out: Path | str) -> list[SceneCounts]:
+def scene_counts(out: storage.Location) -> list[SceneCounts]:
     """Every scene of the build folder ``out`` (records first, else the manifest), sorted by scene id.
 
     A folder with neither ``records/`` nor ``manifest.json`` is a :class:`BuildFolderError`; records or a
     manifest of a schema this labelgen does not read are a
     :class:`~labelgen.manifests.store.FolderSchemaError` naming ``labelgen upgrade``."""
-    out = Path(out)
-    if not out.is_dir():
+    out = storage.location(out)
+    if not storage.is_dir(out):
         raise BuildFolderError(f"{out}: no such folder; give the --out folder of a `labelgen build`")
-    if (out / RECORDS_DIR).is_dir():
+    path = storage.join(out, "manifest.json")
+    if storage.is_dir(storage.join(out, RECORDS_DIR)):
         scenes = []
         for rec in iter_records(out):
             check_schema(rec, record_path(out, rec["scene"]), out)
             scenes.append(_from_record(rec))
-        if scenes or not (out / "manifest.json").is_file():
+        if scenes or not storage.exists(path):
             return sorted(scenes, key=lambda s: s.scene)
-    path = out / "manifest.json"
-    if not path.is_file():
-        raise _not_a_build(out)
     try:
-        manifest = json.loads(path.read_text())
+        manifest = json.loads(storage.read_bytes(path))
+    except FileNotFoundError:
+        raise _not_a_build(out) from None
     except ValueError as exc:
         raise BuildFolderError(f"{path}: not valid JSON ({exc}); rewrite it with `labelgen manifest {out}`") from None
     if not isinstance(manifest, dict) or "totals" not in manifest:
