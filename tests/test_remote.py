@@ -298,3 +298,36 @@ def test_labelgen_manifest_rewrites_a_remote_manifest_from_its_records(s3, world
     result = CliRunner().invoke(cli, ["manifest", out])
     assert result.exit_code == 0, result.output
     assert _keys(s3, "run-manifest")["manifest.json"] == before
+
+
+def test_two_partitioned_jobs_into_one_prefix_give_the_single_build(s3, world, reference):
+    out = f"s3://{BUCKET}/run-parts"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    jobs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "labelgen.cli", *_args(world, out, "--part", f"{i}/2")],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in (1, 2)
+    ]
+    for job in jobs:
+        stdout, stderr = job.communicate(timeout=300)
+        assert job.returncode == 0, stdout + stderr
+    result = CliRunner().invoke(cli, ["manifest", out])
+    assert result.exit_code == 0, result.output
+    assert _remote_files(s3, "run-parts") == folder_files(reference)
+
+
+def test_audit_of_a_remote_build_writes_its_report_locally(s3, world, tmp_path, monkeypatch):
+    out = f"s3://{BUCKET}/run-audit"
+    assert CliRunner().invoke(cli, _args(world, out)).exit_code == 0
+    monkeypatch.setenv("LABELGEN_CACHE_DIR", str(tmp_path / "cache"))
+    result = CliRunner().invoke(cli, ["audit", out, "--quiet", "--examples", "1"])
+    assert result.exit_code == 0, result.output
+    (mirror,) = (tmp_path / "cache" / "outs").iterdir()
+    assert (mirror / "audit" / "index.html").is_file()
+    assert str(mirror / "audit" / "index.html") in result.output
+    assert not [k for k in _keys(s3, "run-audit") if k.startswith("audit/")], "the report is not uploaded"
