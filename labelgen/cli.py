@@ -405,9 +405,10 @@ def upgrade(out, depth_codec) -> None:
 @click.option(
     "--overwrite",
     is_flag=True,
-    help="Regenerate OUT/world and rebuild OUT/labels when they differ from (or match) what is asked.",
+    help="Regenerate OUT/world and rebuild every scene of OUT/labels (default: an identical world is reused and "
+    "the build resumed; a world of other parameters is refused). Files labelgen did not write are never touched.",
 )
-@click.option("--quiet", is_flag=True, help="No progress bars and no world line (stderr / stdout).")
+@click.option("--quiet", is_flag=True, help="No progress bars (stderr) and no world line.")
 def demo(out, n_scenes, samples, seed, workers, no_inject, overwrite, quiet) -> None:
     """Generate a small synthetic world (known truth) and build its labels with the sim model.
 
