@@ -124,7 +124,7 @@ def _licence_text(licence: Mapping[str, Any] | None) -> list[str]:
             "sharing the labels: they apply to these files as to the data they come from.",
         ]
     else:
-        lines += [f"The labels carry the same licence ({name})."]
+        return [*lines, f"The labels carry the same licence ({name})."]
     lines += [
         "",
         "labelgen itself (the code that made the labels) is Apache-2.0; that licence does not extend to data it",
@@ -239,8 +239,9 @@ def render_card(manifest: Mapping[str, Any], codecs: Mapping[str, str] | None = 
     body += [
         "",
         "Each image is `label_width x label_height` (null: `width x height`) with intrinsics `K_label` (null:",
-        "`K`). Every shard records the codec of both columns in its metadata; `labelgen.manifests.codec.",
-        "decode_depth(blob)` decodes every codec (by the blob's magic bytes). A PNG-16 blob with OpenCV or Pillow:",
+        "`K`). Every shard records the codec of both columns in its metadata;",
+        "`labelgen.manifests.codec.decode_depth(blob)` decodes every codec (by the blob's magic bytes). A PNG-16",
+        "blob with OpenCV or Pillow:",
         "",
         "```python",
         "import io",
