@@ -223,3 +223,12 @@ def test_build_with_an_unknown_split_fails_with_the_known_ones(world, tmp_path) 
     result = _build(world, tmp_path / "o", "--split", "bogus")
     assert result.exit_code != 0
     assert "nuScenes split 'bogus' is not an official split; known splits: all, train, val" in result.output
+
+
+def test_labelgen_datasets_names_the_nuscenes_splits() -> None:
+    from labelgen.cli import cli
+
+    result = CliRunner().invoke(cli, ["datasets"])
+    assert result.exit_code == 0, result.output
+    nuscenes = result.output.split("\nkitti")[0]
+    assert "--split all (default) or an official scene list: train, val, test, mini_train, mini_val" in nuscenes
