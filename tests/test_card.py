@@ -272,3 +272,20 @@ def test_a_users_readme_survives_a_rebuild_of_the_manifest(build, tmp_path, capl
     assert (out / CARD_NAME).read_text() == "# Our labels\n\nInternal notes.\n"
     assert "was not written by labelgen" in caplog.text
     shutil.rmtree(out)
+
+
+def test_a_kitti_build_inherits_cc_by_nc_sa_3_0(tmp_path) -> None:
+    """A real adapter's licence end to end: shard metadata, manifest and card of a KITTI build."""
+    from conftest import build_with_tiny_model
+    from kitti_fixture import write_kitti_fixture
+
+    fx = write_kitti_fixture(tmp_path / "kitti", frames=5)
+    out, _ = build_with_tiny_model(tmp_path, "kitti", fx.root)
+    kitti = get_adapter("kitti").licence
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["licence"] == kitti.to_dict()
+    text = (out / CARD_NAME).read_text()
+    meta = _front_matter(text)
+    assert meta["license"] == "cc-by-nc-sa-3.0" and "kitti" in meta["tags"] and "synthetic" not in meta["tags"]
+    assert "[CC BY-NC-SA 3.0](https://www.cvlibs.net/datasets/kitti/raw_data.php)" in text
+    assert "non-commercial use only" in text
