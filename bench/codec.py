@@ -12,13 +12,15 @@ pixels every codec stores, see ``labelgen.manifests.codec``):
   1600x900, the smooth output of a real network (MoGe-2 predicts at about that size);
 * ``lidar``: the projected sparse LiDAR images of both worlds (``lidar_depth``).
 
-Codecs: those of ``output.depth_codec`` (png16, jpegls, jpegxl, log16, lerc), the ``lidar_depth``
+Codecs: those of ``output.depth_codec`` (png16, jpegls, jpegxl, log16, lerc, jpegxl-log), the ``lidar_depth``
 column's ``sparse-u16`` (``output.lidar_codec``: the occupied pixels only), plus reference
-variants that are not options: ``png16-l6`` (zlib level 6, no RLE strategy), ``lerc-abs`` (LERC
+variants that are not options: ``png16-cv2`` (the same PNG-16 as OpenCV writes it, which labelgen
+did before its own writer), ``png16-l6`` (zlib level 6, no RLE strategy), ``lerc-abs`` (LERC
 on metres with the png16 bound, max error 1/512 m), ``log16-jls`` (the log16 layout with a
 JPEG-LS payload instead of PNG), ``jpegxl-e3`` / ``jpegxl-e7`` (JPEG-XL lossless of the png16
-values at efforts 3 and 7) and ``logq-jxl`` (ln depth in fixed steps of 2e-3, i.e. relative
-error <= 0.1 %, as uint16 in JPEG-XL lossless at effort 1).
+values at efforts 3 and 7), ``log-jls`` (the ``jpegxl-log`` values, ln depth in steps of ~2e-3,
+with a JPEG-LS payload) and ``jpegxl-log-e1`` / ``jpegxl-log-e3`` (``jpegxl-log``, whose payload is
+JPEG-XL lossless at effort 2, at efforts 1 and 3).
 
     .venv/bin/python bench/codec.py                       # all sets, best of 3 per image
     .venv/bin/python bench/codec.py --root PATH/TO/nuscenes --repeat 5
@@ -99,26 +101,45 @@ def _jxl(effort: int) -> Encoder:
     return enc
 
 
-_LOGQ_STEP = 2e-3  # ln-depth step: relative error <= 1e-3 (0.1 %)
-_LOGQ_LO = math.log(0.5 / 256)
+def _logjxl_effort(effort: int) -> Encoder:
+    """``jpegxl-log`` with another JPEG-XL effort (the same values; decoded by ``decode_depth``)."""
+
+    def enc(depth: np.ndarray, sparse: bool) -> bytes:
+        old, C.LOGJXL_EFFORT = C.LOGJXL_EFFORT, effort
+        try:
+            return C.encode_depth(depth, "jpegxl-log")
+        finally:
+            C.LOGJXL_EFFORT = old
+
+    return enc
 
 
-def _logq_jxl(depth: np.ndarray, sparse: bool) -> bytes:
+def _png16_opencv(depth: np.ndarray, sparse: bool) -> bytes:
+    """``png16`` as OpenCV writes it (``PNG_WRITER = "opencv"``: the writer before labelgen's own)."""
+    old, C.PNG_WRITER = C.PNG_WRITER, "opencv"
+    try:
+        return C.encode_depth(depth, "png16", sparse=sparse)
+    finally:
+        C.PNG_WRITER = old
+
+
+def _log_jls(depth: np.ndarray, sparse: bool) -> bytes:
+    """The ``jpegxl-log`` values (ln depth in steps of ``LOG_STEP``) with a JPEG-LS payload."""
     import imagecodecs
 
-    d, valid = C._valid(depth)
-    q = np.zeros(d.shape, np.uint16)
-    q[valid] = np.rint((np.log(d[valid].astype(np.float64)) - _LOGQ_LO) / _LOGQ_STEP).astype(np.uint16) + 1
-    return bytes(imagecodecs.jpegxl_encode(q, lossless=True, effort=1))
+    blob = C.encode_depth(depth, "jpegxl-log")
+    q = imagecodecs.jpegxl_decode(memoryview(blob)[24:])
+    return blob[:24] + bytes(imagecodecs.jpegls_encode(q))
 
 
-def _logq_jxl_decode(blob: bytes) -> np.ndarray:
+def _log_jls_decode(blob: bytes) -> np.ndarray:
     import imagecodecs
 
-    levels = int(math.log(65535 / 256 / math.exp(_LOGQ_LO)) / _LOGQ_STEP) + 2  # the q the encoder can write
-    lut = np.exp(_LOGQ_LO + np.arange(-1, levels, dtype=np.float64) * _LOGQ_STEP).astype(np.float32)
+    near, step = struct.unpack_from("<dd", blob, 8)
+    q = imagecodecs.jpegls_decode(blob[24:])
+    lut = (near * np.exp(np.arange(-1, int(q.max()), dtype=np.float64) * step)).astype(np.float32)
     lut[0] = 0
-    return lut[imagecodecs.jpegxl_decode(blob)]
+    return lut[q]
 
 
 def codecs(names: list[str] | None) -> dict[str, tuple[Encoder, Decoder, bool]]:
@@ -134,12 +155,15 @@ def codecs(names: list[str] | None) -> dict[str, tuple[Encoder, Decoder, bool]]:
     sparse = getattr(C, "SPARSE_CODEC", None)  # the lidar_depth column's own codec (output.lidar_codec)
     if sparse:
         out[sparse] = (lambda d, s: C.encode_depth(d, sparse), lambda b: C.decode_depth(b, sparse), True)
+    out["png16-cv2"] = (_png16_opencv, C.decode_depth_png16, True)
     out["png16-l6"] = (_png_l6, C.decode_depth_png16, True)
     out["lerc-abs"] = (_lerc_abs, _lerc_abs_decode, have_ic)
     out["log16-jls"] = (_log16_jls, _log16_jls_decode, have_ic)
     out["jpegxl-e3"] = (_jxl(3), lambda b: C.decode_depth(b, "jpegxl"), have_ic)
     out["jpegxl-e7"] = (_jxl(7), lambda b: C.decode_depth(b, "jpegxl"), have_ic)
-    out["logq-jxl"] = (_logq_jxl, _logq_jxl_decode, have_ic)
+    out["log-jls"] = (_log_jls, _log_jls_decode, have_ic)
+    out["jpegxl-log-e1"] = (_logjxl_effort(1), lambda b: C.decode_depth(b, "jpegxl-log"), have_ic)
+    out["jpegxl-log-e3"] = (_logjxl_effort(3), lambda b: C.decode_depth(b, "jpegxl-log"), have_ic)
     return {k: v for k, v in out.items() if not names or k in names}
 
 
@@ -261,7 +285,7 @@ def print_table(title: str, maps: list[np.ndarray], table: dict[str, tuple], rep
     cover = np.mean([np.mean(C.quantise_depth256(d) > 0) for d in maps])
     print(f"\n{title}: {len(maps)} images {w}x{h}, {100 * cover:.1f} % of pixels with depth, best of {repeat}")
     head = (
-        f"{'codec':<10} {'B/px':>6} {'KiB/img':>8} {'vs png16':>8} {'enc ms':>7} {'dec ms':>7} "
+        f"{'codec':<13} {'B/px':>6} {'KiB/img':>8} {'vs png16':>8} {'enc ms':>7} {'dec ms':>7} "
         f"{'max mm':>7} {'mean mm':>7} {'max rel':>8} {'mean rel':>8}"
     )
     print(head)
@@ -269,14 +293,14 @@ def print_table(title: str, maps: list[np.ndarray], table: dict[str, tuple], rep
     base = None
     for name, (enc, dec, ok) in table.items():
         if not ok:
-            print(f"{name:<10} skipped (needs imagecodecs: pip install 'labelgen[codecs]')")
+            print(f"{name:<13} skipped (needs imagecodecs: pip install 'labelgen[codecs]')")
             continue
         r = measure(maps, enc, dec, repeat, sparse)
         if name == "png16":
             base = r["bpp"]
         ratio = f"{base / r['bpp']:.2f}x" if base else "-"
         line = (
-            f"{name:<10} {r['bpp']:6.3f} {r['kib']:8.1f} {ratio:>8} {r['enc_ms']:7.1f} {r['dec_ms']:7.1f} "
+            f"{name:<13} {r['bpp']:6.3f} {r['kib']:8.1f} {ratio:>8} {r['enc_ms']:7.1f} {r['dec_ms']:7.1f} "
             f"{r['max_abs_mm']:7.2f} {r['mean_abs_mm']:7.3f} {r['max_rel']:8.1e} {r['mean_rel']:8.1e}"
         )
         if r["mismatched"]:

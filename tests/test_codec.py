@@ -374,3 +374,30 @@ def test_upgrade_through_lossy_codecs_stays_within_their_bounds(png16_build, tmp
 def test_upgrade_refuses_an_unknown_codec(png16_build):
     result = CliRunner().invoke(cli, ["upgrade", str(png16_build), "--depth-codec", "webp"])
     assert result.exit_code != 0 and "webp" in result.output
+
+
+@needs("jpegxl-log")
+def test_upgrade_transcodes_to_jpegxl_log_within_its_bound(png16_build, tmp_path):
+    from labelgen.audit.verify import verify_build
+
+    ref = _labels_by_key(png16_build)
+    out = tmp_path / "labels"
+    shutil.copytree(png16_build, out)
+    result = CliRunner().invoke(cli, ["upgrade", str(out), "--depth-codec", "jpegxl-log"])
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    assert "from png16 to jpegxl-log" in result.output
+    after = _shard_metas(out)
+    assert all(m["codecs"] == {"depth": "jpegxl-log", "lidar_depth": "sparse-u16"} for m in after)
+    assert [m["label_sha256"] for m in after] == [m["label_sha256"] for m in _shard_metas(png16_build)]
+    # labels within 0.1 % of the floats (and png16 within 1/512 m of them)
+    _check_against_png16(_labels_by_key(out), ref, "jpegxl-log")
+    assert not verify_build(out).problems
+    # and back to png16: every pixel kept, within 0.1 % and two png16 quantisations (1/256 m)
+    result = CliRunner().invoke(cli, ["upgrade", str(out), "--depth-codec", "png16"])
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    for key, (depth, _) in _labels_by_key(out).items():
+        if depth is not None:
+            keep = ref[key][0] > 0
+            np.testing.assert_array_equal(depth > 0, keep)
+            err = np.abs(depth[keep].astype(np.float64) - ref[key][0][keep])
+            assert np.all(err <= 1e-3 * ref[key][0][keep] + 1 / 256 + 1e-6)

@@ -18,6 +18,8 @@ codec         blob                                            error bound (vs th
 ``jpegxl``    JPEG-XL lossless (effort 1) of the same uint16  abs <= 1/512 m, same values  imagecodecs
 ``log16``     header (near, far) + PNG-16 of log-spaced q     rel <= 1e-4                  OpenCV
 ``lerc``      header + LERC2 of ``ln d``, max error 5e-4      rel <= 5.0e-4                imagecodecs
+``jpegxl-log`` header + JPEG-XL lossless of ln d in steps      rel <= 1e-3 (0.1 %)          imagecodecs
+              of ``LOG_STEP`` (~2e-3)
 ============  ==============================================  ===========================  ================
 
 ``png16`` (the default) is what any PNG reader opens: ``cv2.imdecode(blob, cv2.IMREAD_UNCHANGED) /
@@ -31,6 +33,20 @@ any two depths of the stored range. ``lerc`` stores ``ln d`` (float32) with LERC
 rounding). Headers (little-endian): ``b"LGlog16\\0" <f4 near> <f4 far> PNG`` and ``b"LGlnlrc\\0"
 <f4 max error> LERC2``; no non-default blob is a valid PNG, so a reader that knows only PNG-16
 refuses it instead of misreading it.
+
+``jpegxl-log``: ``q = round(ln(d / near) / step) + 1`` (0 = none) as uint16, JPEG-XL lossless at
+effort ``LOGJXL_EFFORT`` (2); header ``b"LGlogjxl" <f8 near> <f8 step>`` (``near`` the image's
+smallest stored depth, ``step = LOG_STEP = 2 ln(1.001) x 0.999``), so a stored depth is within
+``exp(step / 2) - 1`` = 0.0999 % of the float (relative error <= ``LOG_REL_ERROR`` = 0.1 %, float32
+rounding included); decoding is ``near * exp((q - 1) * step)``. It is the codec chosen by
+measurement for small labels (``bench/codec.py``: 2.4-3.0x fewer bytes than ``png16`` on synthetic,
+real and smooth labels), at a relative instead of an absolute bound: coarser than ``png16`` beyond
+~2 m, finer below.
+
+``png16`` blobs are written by labelgen itself when imagecodecs is installed (``PNG_WRITER``):
+quantisation and the Paeth filter of every row in one numba pass, then libdeflate at level 1, a
+standard PNG with exactly the pixels OpenCV would write, ~3x faster than ``cv2.imencode``; without
+imagecodecs (or with ``PNG_WRITER = "opencv"``) OpenCV writes it.
 
 :func:`decode_depth` decodes any of them: by the codec named (a shard records its columns' codecs
 in its metadata) or, without one, by the blob's magic bytes (PNG ``\\x89PNG``, JPEG-LS ``\\xff\\xd8``,
@@ -78,7 +94,7 @@ __all__ = [
 DEPTH_SCALE = 256.0
 MAX_DEPTH_M = 65535.0 / DEPTH_SCALE
 
-CODECS: tuple[str, ...] = ("png16", "jpegls", "jpegxl", "log16", "lerc")
+CODECS: tuple[str, ...] = ("png16", "jpegls", "jpegxl", "log16", "lerc", "jpegxl-log")
 DEFAULT_CODEC = "png16"
 # Descriptive ids (the shard metadata's legacy ``codec`` key uses the depth column's id); decode_depth
 # accepts these as well as the short names.
@@ -88,15 +104,24 @@ CODEC_IDS: dict[str, str] = {
     "jpegxl": "jpegxl-depth256",
     "log16": "log16-png",
     "lerc": "lerc-logdepth",
+    "jpegxl-log": "jpegxl-logdepth-rel1e-3",
 }
 _BY_ID = {v: k for k, v in CODEC_IDS.items()}
 # The lidar_depth column's codec (labelgen.manifests.sparse_codec): the occupied pixels only. Not one
 # of CODECS (it is no choice for the dense depth), but every function here knows it.
-_NEEDS_IMAGECODECS = frozenset({"jpegls", "jpegxl", "lerc"})
+_NEEDS_IMAGECODECS = frozenset({"jpegls", "jpegxl", "lerc", "jpegxl-log"})
 
 LOG16_MAGIC = b"LGlog16\x00"
 LERC_MAGIC = b"LGlnlrc\x00"
 LERC_LOG_ERROR = 5e-4  # max error of ln(depth): relative error <= exp(5e-4) - 1 = 0.05 %
+LOGJXL_MAGIC = b"LGlogjxl"
+# jpegxl-log: ln depth in steps of LOG_STEP, so a stored depth is within exp(LOG_STEP / 2) - 1 (0.0999 %)
+# of the float that was encoded, under the 0.1 % (LOG_REL_ERROR) bound with room for float32 rounding.
+LOG_REL_ERROR = 1e-3
+LOG_STEP = 2.0 * math.log1p(LOG_REL_ERROR) * 0.999
+LOGJXL_EFFORT = (
+    2  # JPEG-XL effort of the payload: effort 1 misses 2x on synthetic labels (1.97x), 2 meets it (bench/codec.py)
+)
 _LOG16_STEPS = 65534  # q in 1..65535
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # Who writes the dense PNG-16 images: "fast" (labelgen's own writer, Paeth rows + libdeflate, used when
@@ -111,6 +136,7 @@ _BOUNDS: dict[str, tuple[float, float]] = {
     "jpegxl": (0.5 / DEPTH_SCALE, math.inf),
     "log16": (math.inf, 1e-4),
     "lerc": (math.inf, math.expm1(LERC_LOG_ERROR) + 1e-6),
+    "jpegxl-log": (math.inf, LOG_REL_ERROR),
     SPARSE_CODEC: (0.5 / DEPTH_SCALE, math.inf),
 }
 
@@ -332,6 +358,40 @@ def _decode_lerc(blob: bytes) -> np.ndarray:
     return out
 
 
+# -- jpegxl-log ------------------------------------------------------------------------------------
+def _encode_logjxl(depth_m: np.ndarray) -> bytes:
+    ic = _imagecodecs("jpegxl-log")
+    d, valid = _valid(depth_m)
+    q = np.zeros(d.shape, np.uint16)
+    near = 1.0
+    if valid.any():
+        v = d[valid].astype(np.float64)
+        near = float(v.min())
+        # q - 1 = round(ln(d / near) / step): <= ln(65535 / 256 * 512) / step + 1 = 5,889 < 65,536
+        q[valid] = (np.rint(np.log(v / near) * (1.0 / LOG_STEP)) + 1.0).astype(np.uint16)
+    payload = ic.jpegxl_encode(q, lossless=True, effort=LOGJXL_EFFORT)
+    return LOGJXL_MAGIC + struct.pack("<dd", near, LOG_STEP) + bytes(payload)
+
+
+def _decode_logjxl(blob: bytes) -> np.ndarray:
+    ic = _imagecodecs("jpegxl-log")
+    if len(blob) < 24:
+        raise CodecError("jpegxl-log depth blob is shorter than its header")
+    near, step = struct.unpack_from("<dd", blob, 8)
+    if not (math.isfinite(near) and near > 0 and math.isfinite(step) and step > 0):
+        raise CodecError(f"jpegxl-log depth blob has an invalid near/step ({near!r}, {step!r})")
+    try:
+        q = ic.jpegxl_decode(memoryview(blob)[24:])
+    except Exception as exc:  # noqa: BLE001 - imagecodecs raises its own error classes
+        raise CodecError(f"jpegxl-log depth payload does not decode ({exc})") from None
+    if q.dtype != np.uint16 or q.ndim != 2:
+        raise CodecError("jpegxl-log depth payload is not a single-channel 16-bit image")
+    top = int(q.max()) if q.size else 0
+    lut = (near * np.exp(np.arange(-1, top, dtype=np.float64) * step)).astype(np.float32)
+    lut[0] = 0.0
+    return lut[q]
+
+
 # -- JPEG-LS / JPEG-XL (lossless of the png16 values) ----------------------------------------------
 def _encode_u16(depth_m: np.ndarray, codec: str) -> bytes:
     ic = _imagecodecs(codec)
@@ -367,6 +427,8 @@ def encode_depth(depth_m: np.ndarray, codec: str = DEFAULT_CODEC, sparse: bool =
         return _encode_log16(depth_m, sparse)
     if name == "lerc":
         return _encode_lerc(depth_m)
+    if name == "jpegxl-log":
+        return _encode_logjxl(depth_m)
     return _encode_u16(depth_m, name)
 
 
@@ -379,6 +441,8 @@ def sniff_codec(blob: bytes | memoryview) -> str:
         return "log16"
     if head.startswith(LERC_MAGIC):
         return "lerc"
+    if head.startswith(LOGJXL_MAGIC):
+        return "jpegxl-log"
     if head.startswith(b"LGspu16\x00"):  # labelgen.manifests.sparse_codec.SPARSE_MAGIC
         return SPARSE_CODEC
     if head.startswith(b"\xff\xd8"):
@@ -405,6 +469,8 @@ def decode_depth(blob: bytes, codec: str | None = None) -> np.ndarray:
         return _decode_log16(bytes(blob))
     if found == "lerc":
         return _decode_lerc(bytes(blob))
+    if found == "jpegxl-log":
+        return _decode_logjxl(bytes(blob))
     if found == SPARSE_CODEC:
         return decode_sparse_dense(blob)
     return _decode_u16(bytes(blob), found)
