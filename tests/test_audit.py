@@ -189,18 +189,27 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
     url = report.resolve().as_uri()
     shot = tmp_path / "shot.png"
     run = subprocess.run(
-        [exe, *flags, f"--screenshot={shot}", "--window-size=1280,2000", url], capture_output=True, timeout=120
+        [exe, *flags, f"--screenshot={shot}", "--window-size=1400,2000", url], capture_output=True, timeout=120
     )
     assert shot.exists(), run.stderr.decode(errors="replace")[-2000:]
     import cv2
 
     img = cv2.imread(str(shot))
-    assert img.shape[:2] == (2000, 1280)
+    assert img.shape[:2] == (2000, 1400)
     assert img.std() > 20  # not blank: text, tables and plots rendered
     dom = subprocess.run([exe, *flags, "--dump-dom", url], capture_output=True, timeout=120).stdout.decode()
     title = _parse(report).title
     assert title.startswith("labelgen audit") and f"<title>{title}</title>" in dom
     assert "pattern-" in dom
+    # the script ran: the table of every row is filled in (one body row per image) and the report is current
+    n = json.loads((report.parent / "summary.json").read_text())["counts"]["images"]
+    body = dom.split('id="rows-table"')[1].split("</tbody>")[0]
+    assert body.count("<tr data-index=") == n > 0
+    assert 'data-state="current"' in dom
+    # a row's view rendered on open (#row=N): its four pictures
+    view = subprocess.run([exe, *flags, "--dump-dom", url + "#row=0"], capture_output=True, timeout=120).stdout.decode()
+    section = view.split('id="row-view"')[1].split("</section>")[0]
+    assert "row 0:" in section and ("data-kind=" in section or "No pictures" in section)
 
 
 def test_errors_section_lists_every_failed_sample_and_scene(build, tmp_path):

@@ -398,7 +398,7 @@ _SCRIPT = r"""
   const NUM = new Set(D.numeric);
   const PAGE = 200;
   const ROWS = D.rows.map((r, i) => ({ i: i, r: r }));
-  const fmt = (v) => v === null || v === undefined ? "-" : (Array.isArray(v) ? v.join(", ") : (typeof v === "number" ? String(+v.toPrecision(4)) : String(v)));
+  const fmt = (v) => v === null || v === undefined ? "-" : (Array.isArray(v) ? v.join(", ") : (typeof v === "number" ? String(Number.isInteger(v) ? v : +v.toPrecision(4)) : String(v)));
   function el(tag, attrs, ...kids) {
     const e = document.createElement(tag);
     for (const [k, v] of Object.entries(attrs || {})) { if (v !== null && v !== undefined) e.setAttribute(k, v); }
@@ -452,9 +452,10 @@ _SCRIPT = r"""
     apply();
   }
   const OPS = { "<": (a, b) => a < b, "<=": (a, b) => a <= b, ">": (a, b) => a > b, ">=": (a, b) => a >= b };
-  function matcher(text) {
+  const text = (row) => row.t === undefined ? (row.t = D.text_columns.map((c) => fmt(row.r[COL[c]]).toLowerCase()).join("\u0001")) : row.t;
+  function matcher(query) {
     const tests = [];
-    for (const tok of text.trim().toLowerCase().split(/\s+/).filter(Boolean)) {
+    for (const tok of query.trim().toLowerCase().split(/\s+/).filter(Boolean)) {
       const m = tok.match(/^([a-z_0-9#]+)(<=|>=|<|>|=)(.*)$/);
       if (m && (m[1] in COL || m[1] === "pictures")) {
         const [, c, op, want] = m;
@@ -465,7 +466,7 @@ _SCRIPT = r"""
           tests.push((row) => { const v = val(row, c); return v !== null && v !== undefined && !isNaN(w) && OPS[op](Number(v), w); });
         }
       } else {
-        tests.push((row) => D.text_columns.some((c) => fmt(row.r[COL[c]]).toLowerCase().includes(tok)));
+        tests.push((row) => text(row).includes(tok));
       }
     }
     return (row) => tests.every((t) => t(row));
@@ -501,7 +502,10 @@ _SCRIPT = r"""
   }
   header(shown, table, true);
   for (const id of ["row-filter", "verdict-filter", "pattern-filter", "pictures-only"]) {
-    for (const ev of ["input", "change"]) document.getElementById(id).addEventListener(ev, () => { state.limit = PAGE; apply(); });
+    let timer = null;  // typing: re-filter once the keys pause (a large build has many rows)
+    const now = () => { state.limit = PAGE; apply(); };
+    const later = ROWS.length > 20000 ? () => { clearTimeout(timer); timer = setTimeout(now, 150); } : now;
+    for (const ev of ["input", "change"]) document.getElementById(id).addEventListener(ev, id === "row-filter" ? later : now);
   }
   document.getElementById("rows-more").addEventListener("click", () => { state.limit += PAGE; render(); });
   apply();
