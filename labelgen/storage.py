@@ -1,7 +1,7 @@
 """Where files live: a local path or an object-store URI (``s3://bucket/prefix/...``).
 
 Public: :func:`is_uri`, :func:`location`, :func:`join`, :func:`relative`, :func:`name_of`,
-:func:`parent_of`, :func:`read_bytes`, :func:`open_input`, :func:`stat`, :func:`exists`,
+:func:`parent_of`, :func:`read_bytes`, :func:`open_input`, :func:`arrow_filesystem`, :func:`stat`, :func:`exists`,
 :func:`is_dir`, :func:`list_names`, :func:`delete`, :func:`upload`, :func:`put_bytes`,
 :func:`create_if_absent`, :func:`remote_fs`, :func:`cache_dir`, :func:`mirror`, :class:`Stat`,
 :class:`ConditionalWriteUnsupported`.
@@ -43,6 +43,7 @@ __all__ = [
     "parent_of",
     "read_bytes",
     "open_input",
+    "arrow_filesystem",
     "stat",
     "exists",
     "is_dir",
@@ -178,18 +179,32 @@ def read_bytes(loc: Location) -> bytes:
         raise _remote_error(exc, loc, "reading") from None
 
 
-def open_input(loc: Location) -> IO[bytes]:
-    """A seekable binary file for reading (pyarrow reads Parquet footers and pages from it with
-    ranged GETs on an object store)."""
+def open_input(loc: Location, sequential: bool = False) -> IO[bytes]:
+    """A seekable binary file for reading. On an object store every read is one ranged GET of just
+    the bytes asked for (pyarrow reads a Parquet footer, then only the column chunks it needs), or,
+    with ``sequential`` (reading a whole file, e.g. to hash it), 8 MiB blocks read ahead."""
     if isinstance(loc, Path):
         return open(loc, "rb")  # noqa: SIM115 - the caller closes it
     fs, path = remote_fs(loc)
     try:
-        return fs.open(path, "rb", cache_type="readahead")
+        if sequential:
+            return fs.open(path, "rb", block_size=8 << 20, cache_type="readahead")
+        return fs.open(path, "rb", cache_type="none")
     except FileNotFoundError:
         raise FileNotFoundError(loc) from None
     except OSError as exc:
         raise _remote_error(exc, loc, "opening") from None
+
+
+def arrow_filesystem(loc: Location) -> tuple[Any, str]:
+    """``(pyarrow filesystem, path in it)`` for ``pyarrow.dataset`` and friends: the local file
+    system, or the fsspec filesystem wrapped for Arrow (``PyFileSystem(FSSpecHandler(fs))``)."""
+    import pyarrow.fs as pafs
+
+    if isinstance(loc, Path):
+        return pafs.LocalFileSystem(), str(loc)
+    fs, path = remote_fs(loc)
+    return pafs.PyFileSystem(pafs.FSSpecHandler(fs)), path
 
 
 def stat(loc: Location) -> Stat | None:

@@ -112,7 +112,7 @@ def verdict_path(out: Path | str, scene: str) -> Path | str:
 def file_sha256(path: Path | str, chunk: int = 1 << 20) -> str:
     """sha256 of a file's bytes (a local file or an object, streamed)."""
     h = hashlib.sha256()
-    with storage.open_input(storage.location(path)) as fh:
+    with storage.open_input(storage.location(path), sequential=True) as fh:
         while block := fh.read(chunk):
             h.update(block)
     return h.hexdigest()
