@@ -69,7 +69,7 @@ TABLE_COLUMNS = [
 PICTURES_REJECTED = 100
 PICTURES_ACCEPTED = 20
 # Metrics drawn on a log axis when they span a wide range.
-_LOG_METRICS = ("sharpness", "lidar_points")
+_LOG_METRICS = ("sharpness", "lidar_points", "abs_rel", "abs_rel_holdout")
 ERROR_CAP = 0.5
 
 

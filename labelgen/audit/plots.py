@@ -79,22 +79,48 @@ def _finite(values: np.ndarray, log: bool) -> np.ndarray:
     return v[v > 0] if log else v
 
 
-def _hist(ax: Any, values: np.ndarray, log: bool = False, split: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-    """Histogram of ``values``; with ``split`` = (accepted, rejected) values, the two stacked on the same bins."""
+def _axis_range(v: np.ndarray, marks: list[float]) -> tuple[float, float]:
+    """The x range of a linear histogram: the whole data, unless a few outliers would squeeze the
+    rest into a couple of bins; then the 1st-99th percentile widened to the threshold marks."""
+    lo, hi = float(v.min()), float(v.max())
+    p_lo, p_hi = (float(x) for x in np.percentile(v, [1, 99]))
+    fin = [m for m in marks if math.isfinite(m)]
+    p_lo, p_hi = min([p_lo, *fin]), max([p_hi, *fin])
+    pad = 0.05 * (p_hi - p_lo)
+    if p_hi > p_lo and hi - lo > 3 * (p_hi - p_lo + 2 * pad):
+        return max(lo, p_lo - pad), min(hi, p_hi + pad)
+    return lo, hi
+
+
+def _hist(
+    ax: Any,
+    values: np.ndarray,
+    log: bool = False,
+    split: tuple[np.ndarray, np.ndarray] | None = None,
+    marks: list[float] | None = None,
+) -> tuple[int, int]:
+    """Histogram of ``values``; with ``split`` = (accepted, rejected) values, the two stacked on the
+    same bins. A few far outliers are drawn in the end bins (:func:`_axis_range`, ``marks``: the
+    threshold values that must stay on the axis). Returns (values drawn in the end bins, values
+    not drawn: zero or negative on a log axis)."""
     v = _finite(values, log)
+    allv = np.asarray(values, np.float64)
+    not_drawn = int((np.isfinite(allv) & (allv <= 0)).sum()) if log else 0
     if v.size == 0:
         ax.text(0.5, 0.5, "no values", ha="center", va="center", transform=ax.transAxes)
-        return
+        return 0, not_drawn
+    lo, hi = float(v.min()), float(v.max())
     if log and v.max() / max(v.min(), 1e-12) > 50:
         bins: Any = np.geomspace(v.min(), v.max() * 1.0001, 50)
         ax.set_xscale("log")
     else:
-        lo, hi = float(v.min()), float(v.max())
+        lo, hi = _axis_range(v, marks or [])
         bins = np.linspace(lo, hi if hi > lo else lo + 1e-9, 51)
+    outside = int(((v < lo) | (v > hi)).sum())
     if split is None:
-        ax.hist(v, bins=bins, color=_ACCEPTED, alpha=0.85)
-        return
-    acc, rej = (_finite(x, log) for x in split)
+        ax.hist(np.clip(v, lo, hi), bins=bins, color=_ACCEPTED, alpha=0.85)
+        return outside, not_drawn
+    acc, rej = (np.clip(_finite(x, log), lo, hi) for x in split)
     ax.hist(
         [acc, rej],
         bins=bins,
@@ -103,6 +129,7 @@ def _hist(ax: Any, values: np.ndarray, log: bool = False, split: tuple[np.ndarra
         alpha=0.9,
         label=[f"accepted ({acc.size})", f"rejected ({rej.size})"],
     )
+    return outside, not_drawn
 
 
 def histogram_png(h: Histogram, title: str | None = None) -> bytes:
@@ -111,9 +138,16 @@ def histogram_png(h: Histogram, title: str | None = None) -> bytes:
     fig = figure()
     ax = fig.add_subplot(111)
     split = (h.accepted, h.rejected) if h.accepted.size + h.rejected.size else None
-    _hist(ax, h.values, log=h.log, split=split)
+    outside, not_drawn = _hist(ax, h.values, log=h.log, split=split, marks=[value for _, _, value, _ in h.lines])
     _thr_lines(ax, h)
-    ax.set_title(title or (f"{h.metric}" + (f"  ({h.missing} missing)" if h.missing else "")))
+    notes = [f"{h.missing} missing"] if h.missing else []
+    if outside:
+        notes.append(f"{outside} beyond the axis, in the end bins")
+    if not_drawn:
+        notes.append(f"{not_drawn} at or below 0, not drawn (log axis)")
+    ax.set_title(title or h.metric, fontsize=11)
+    if notes:
+        ax.set_xlabel("; ".join(notes), fontsize=8)
     ax.set_ylabel("images")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7)
