@@ -640,3 +640,105 @@ def png16_paeth_depth(depth, scale):
         _paeth_row(cur, up, out[y], w)
         cur, up = up, cur
     return out
+
+
+# --------------------------------------------------------------------------------------------------
+# held-out errors of the split fits (labelgen.filters.metrics.fit_metrics)
+
+
+@numba.njit(cache=True, nogil=True)
+def _pairwise_block(a, lo, n):
+    """numpy's pairwise sum of a block of at most 128 elements: sequential below 8, else 8 accumulators."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    m = n - (n % 8)
+    i = 8
+    while i < m:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True, nogil=True)
+def _pairwise_sum(a, n):
+    """numpy's pairwise summation of ``a[:n]`` (float64), bitwise, as ``np.add.reduce`` sums a
+    contiguous array: blocks of at most 128 elements (:func:`_pairwise_block`), larger ranges split
+    in two at ``n // 2`` rounded down to a multiple of 8, left sum + right sum. Iterative (an
+    explicit stack) rather than recursive, which numba's cache does not support well."""
+    if n <= 128:
+        return _pairwise_block(a, 0, n)
+    los = np.empty(128, np.int64)
+    ns = np.empty(128, np.int64)
+    stage = np.empty(128, np.int64)
+    vals = np.empty(128)
+    top = 0
+    nv = 0
+    los[0] = 0
+    ns[0] = n
+    stage[0] = 0
+    while top >= 0:
+        lo = los[top]
+        m = ns[top]
+        if m <= 128:
+            vals[nv] = _pairwise_block(a, lo, m)
+            nv += 1
+            top -= 1
+            continue
+        n2 = m // 2
+        n2 -= n2 % 8
+        if stage[top] == 0:
+            stage[top] = 1
+            top += 1
+            los[top], ns[top], stage[top] = lo, n2, 0
+        elif stage[top] == 1:
+            stage[top] = 2
+            top += 1
+            los[top], ns[top], stage[top] = lo + n2, m - n2, 0
+        else:
+            vals[nv - 2] = vals[nv - 2] + vals[nv - 1]
+            nv -= 1
+            top -= 1
+    return vals[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def holdout_errors(d, l, half, s, t):
+    """``(abs_rel, delta1, count)`` of the line ``s d + t`` on the points *not* in ``half`` (indices),
+    over those with ``s d + t > 0`` (finite): the metrics' ``_errors`` of the held-out half, with the
+    same per-point values in the same order and numpy's pairwise sum (so the same floats);
+    ``count = 0`` (and NaNs) when no point qualifies."""
+    n = d.size
+    rest = np.ones(n, np.bool_)
+    for k in range(half.size):
+        rest[half[k]] = False
+    rel = np.empty(n)
+    m = 0
+    inside = 0
+    for i in range(n):
+        if rest[i]:
+            a = s * d[i] + t
+            if a > 0 and np.isfinite(a):
+                li = l[i]
+                rel[m] = abs(a - li) / li
+                if max(a / li, li / a) < 1.25:
+                    inside += 1
+                m += 1
+    if m == 0:
+        return np.nan, np.nan, 0
+    return _pairwise_sum(rel, m) / m, inside / m, m

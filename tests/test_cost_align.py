@@ -143,3 +143,24 @@ def test_quartiles_and_median_are_numpys_bitwise():
         assert align.median(x) == np.median(x)
     with pytest.raises(ValueError):
         align.quartiles(np.array([]))
+
+
+def test_pairwise_sum_is_numpys_sum_bitwise():
+    rng = np.random.default_rng(3)
+    for n in (1, 7, 8, 9, 127, 128, 129, 1000, 4097, 20011):
+        a = rng.standard_normal(n) * rng.random(n) * 1e3
+        assert _kernels._pairwise_sum(a, n) == np.sum(a)
+
+
+def test_holdout_errors_are_the_numpy_formula():
+    d, l = problem(3001, 9, 0.1)
+    for half in M.split_halves(d.size)[:3]:
+        for s, t in ((0.9, 0.5), (1.9, 0.7), (-1.0, 5.0), (-1.0, -1.0)):  # the last: no point qualifies
+            rest = np.ones(d.size, bool)
+            rest[half] = False
+            want = M._errors(s * d[rest] + t, l[rest])
+            a_rel, d1, count = _kernels.holdout_errors(d, l, half, s, t)
+            if want[0] is None:
+                assert count == 0
+            else:
+                assert (a_rel, d1) == want and count > 0

@@ -65,6 +65,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from labelgen import _kernels
 from labelgen.align import AlignResult, median, quartiles
 from labelgen.geometry import SparseDepth
 from labelgen.manifests.schema import METRIC_NAMES  # the metric columns, in schema order (one list)
@@ -237,8 +238,8 @@ def fit_metrics(
     used); ``alignment``: its :class:`~labelgen.align.AlignResult` on all of them; ``fit(d, l)``: the
     same alignment method, called on each half."""
     out: dict[str, float | None] = dict.fromkeys(FIT_METRICS)
-    d = np.asarray(model_depth, dtype=np.float64)
-    lid = np.asarray(lidar_depth, dtype=np.float64)
+    d = np.ascontiguousarray(model_depth, dtype=np.float64)
+    lid = np.ascontiguousarray(lidar_depth, dtype=np.float64)
     n = d.size
     if alignment is None or alignment.degenerate or n < _MIN_FIT_PIXELS:
         return out
@@ -255,17 +256,16 @@ def fit_metrics(
     # same optimum in about half the steps), for fits that take one
     warm = {"start": s} if _takes_start(fit) else {}
     for half in split_halves(n, splits):
-        rest = np.ones(n, bool)
-        rest[half] = False
         res = fit(d[half], lid[half], **warm)
         if res.degenerate:
             degenerate = True
             continue
         scales.append(float(res.scale))
-        a_rel, d1 = _errors(res.scale * d[rest] + res.shift, lid[rest])
-        if a_rel is not None:
-            abs_rels.append(a_rel)
-            delta1s.append(d1)
+        # _errors of the other half, compiled (the same values; labelgen._kernels.holdout_errors)
+        a_rel, d1, count = _kernels.holdout_errors(d, lid, half, float(res.scale), float(res.shift))
+        if count:
+            abs_rels.append(float(a_rel))
+            delta1s.append(float(d1))
     if degenerate or not scales:
         out["scale_spread"] = SPREAD_DEGENERATE
     else:
