@@ -1,10 +1,10 @@
 """Trainer-side reader of a labelgen build: rows, depth labels and point maps, with pushdown.
 
 Public: :class:`LabelSet` (``scenes``, ``rows``, ``decode_depth``, ``decode_lidar``, ``read_image``,
-``point_map``, ``reference_pose``, ``frame_poses``, ``scene_table``, ``stats``), :class:`Row`,
+``point_map``, ``reference_pose``, ``frame_poses``, ``scene_table``, ``scene_columns``, ``stats``), :class:`Row`,
 :class:`ReadStats`, :class:`ReaderError`, :class:`ManifestError`, :class:`IntegrityError`,
 :class:`SchemaVersionError`, ``SUPPORTED_SCHEMA_VERSIONS``, ``BLOB_COLUMNS``, :func:`row_K`, :func:`row_T`,
-:func:`geometry_finite`, :func:`manifest_problems`.
+:func:`geometry_finite`, :func:`manifest_problems`, :func:`frame_poses_of`.
 
 A build (schema version 2) keeps, per scene, a **label shard** ``OUT/shards/<name>.parquet``
 (identity, geometry, depth blobs, alignment, metrics, error) and a small **verdict table**
@@ -116,6 +116,7 @@ __all__ = [
     "row_T",
     "row_label_size",
     "row_K_label",
+    "frame_poses_of",
     "geometry_finite",
     "manifest_problems",
 ]
@@ -1063,26 +1064,39 @@ class LabelSet:
         poses = self._frame_poses.get(scene)
         if poses is None:
             table = self.scene_table(scene)
-            frames = table.column("frame_index").to_numpy()
-            cam_poses = table.column("T_world_ego").to_pylist()
-            key_poses = (
-                table.column("frame_T_world_ego").to_pylist()
-                if "frame_T_world_ego" in table.column_names
-                else [None] * len(frames)
+            key = "frame_T_world_ego" in table.column_names
+            poses = frame_poses_of(
+                {"frame_index": f, "T_world_ego": c, "frame_T_world_ego": k}
+                for f, c, k in zip(
+                    table.column("frame_index").to_pylist(),
+                    table.column("T_world_ego").to_pylist(),
+                    table.column("frame_T_world_ego").to_pylist() if key else [None] * table.num_rows,
+                )
             )
-            keyframe: dict[int, Any] = {}
-            first_camera: dict[int, Any] = {}
-            for f, key_pose, cam_pose in zip(frames.tolist(), key_poses, cam_poses):
-                if key_pose is not None and f not in keyframe:
-                    keyframe[f] = key_pose
-                if f not in first_camera:
-                    first_camera[f] = cam_pose
-            poses = {
-                f: np.asarray(keyframe.get(f, first_camera[f]), dtype=np.float64).reshape(4, 4)
-                for f in sorted(first_camera)
-            }
             self._frame_poses[scene] = poses
         return poses
+
+    def scene_columns(self, scene: str, columns: Iterable[str]) -> pa.Table:
+        """Some label columns of a scene's shard, in shard row order, read now and not cached (a
+        column the shard predates comes back as nulls). For indexes over many scenes, where
+        :meth:`scene_table` (every non-blob column, cached) would hold them all in memory."""
+        sid = self._shard_of(scene)
+        shard = self._shards[sid]
+        wanted = list(dict.fromkeys(columns))
+        bad = [c for c in wanted if c in BLOB_COLUMNS or c not in _COLUMN_TYPES or c in VERDICT_FIELDS]
+        if bad:
+            raise ReaderError(f"scene_columns(): {bad} are not non-blob label columns")
+        present = [c for c in wanted if c in shard.names]
+        pf = self._file(sid)
+        with self._reading(shard.path):
+            table = pf.read(columns=present)
+        md = pf.metadata
+        for g in range(md.num_row_groups):
+            self.stats.parquet_bytes += _chunk_bytes(md, shard.names, g, present)
+        self.stats.row_groups_read += md.num_row_groups
+        return pa.table(
+            {c: table.column(c) if c in present else pa.nulls(md.num_rows, type=_COLUMN_TYPES[c]) for c in wanted}
+        )
 
     def reference_pose(self, scene: str) -> np.ndarray:
         """``T_world_reference`` (4, 4) float64: the frame pose of the scene's first frame."""
@@ -1138,6 +1152,23 @@ class LabelSet:
         # No depth, or a point that is not finite (e.g. a non-finite reference pose of the scene).
         pts[~((depth > 0) & np.isfinite(pts).all(axis=-1))] = np.nan
         return pts
+
+
+def frame_poses_of(rows: Iterable[Mapping[str, Any]]) -> dict[int, np.ndarray]:
+    """``frame_index -> T_world_frame`` of rows given in shard order (every camera row of the
+    frames wanted): ``frame_T_world_ego`` of the frame's first row that has it, else ``T_world_ego``
+    of its first row (the rule of :meth:`LabelSet.frame_poses`)."""
+    keyframe: dict[int, Any] = {}
+    first_camera: dict[int, Any] = {}
+    for row in rows:
+        f, key_pose = row["frame_index"], row.get("frame_T_world_ego")
+        if key_pose is not None and f not in keyframe:
+            keyframe[f] = key_pose
+        if f not in first_camera:
+            first_camera[f] = row["T_world_ego"]
+    return {
+        f: np.asarray(keyframe.get(f, first_camera[f]), dtype=np.float64).reshape(4, 4) for f in sorted(first_camera)
+    }
 
 
 def _labelgen_meta(pf: pq.ParquetFile, path: Path) -> dict[str, Any]:

@@ -101,7 +101,14 @@ except ImportError:  # without torch: a MissingExtraError naming labelgen[torch]
     raise
 
 from labelgen.geometry import inv_T, pixel_rays
-from labelgen.reader import LabelSet, ReaderError, geometry_finite, row_K_label, row_label_size
+from labelgen.reader import (
+    LabelSet,
+    ReaderError,
+    frame_poses_of,
+    geometry_finite,
+    row_K_label,
+    row_label_size,
+)
 from labelgen.resample import resample_depth, resample_sparse, scale_K
 
 __all__ = [
@@ -610,7 +617,9 @@ class DVGTBatches(Dataset):
         self._rays: OrderedDict[tuple, np.ndarray] = OrderedDict()
 
     def _index_scene(self, labels: LabelSet, scene: str) -> _SceneIndex | str:
-        table = labels.scene_table(scene)
+        # Five columns, not cached: an index over thousands of scenes stays small (and cheap to
+        # pickle to DataLoader workers).
+        table = labels.scene_columns(scene, ["frame_index", "camera", "error", "width", "height"])
         frame_idx = table.column("frame_index").to_pylist()
         if not frame_idx:
             return "no rows"
@@ -668,11 +677,12 @@ class DVGTBatches(Dataset):
         labels = self.labels[plan.source]
         T, V = len(plan.frames), len(plan.cameras)
         W, H = plan.size
-        rows = {
-            (r["frame_index"], r["camera"]): r
-            for r in labels.rows(plan.scene, frame_index=list(plan.frames), camera=list(plan.cameras))
-        }
-        poses = labels.frame_poses(plan.scene)
+        # Every camera row of the batch's frames (their row groups are read anyway): the frame poses
+        # follow LabelSet.frame_poses's rule without reading (and caching) the whole scene.
+        frame_rows = list(labels.rows(plan.scene, frame_index=list(plan.frames)))
+        poses = frame_poses_of(frame_rows)
+        wanted = set(plan.cameras)
+        rows = {(r["frame_index"], r["camera"]): r for r in frame_rows if r["camera"] in wanted}
         T_ref_world = inv_T(poses[plan.frames[0]])
         images = np.empty((T, V, 3, H, W), np.uint8)
         points = np.zeros((T, V, H, W, 3), np.float32)

@@ -612,3 +612,28 @@ def test_float_equality_and_unknown_names_are_errors_naming_the_fix(sim_build):
         list(labels.rows(frame_index="x"))
     with pytest.raises(ReaderError, match="where= takes a string"):
         list(labels.rows(where=0.1))
+
+
+def test_scene_columns_read_some_columns_uncached_and_frame_poses_of_rows_follow_the_rule(sim_build):
+    from labelgen.reader import frame_poses_of
+
+    labels = LabelSet(sim_build)
+    cols = labels.scene_columns(SCENE, ["frame_index", "camera", "width"])
+    assert cols.column_names == ["frame_index", "camera", "width"] and cols.num_rows == 18
+    table = labels.scene_table(SCENE)
+    assert cols.column("camera").to_pylist() == table.column("camera").to_pylist()
+    labels = LabelSet(sim_build)
+    labels.scene_columns(SCENE, ["frame_index"])
+    assert labels._scene_tables == {}  # not cached
+    with pytest.raises(ReaderError, match="not non-blob label columns"):
+        labels.scene_columns(SCENE, ["depth"])
+    poses = labels.frame_poses(SCENE)
+    got = frame_poses_of(labels.rows(SCENE))
+    assert sorted(got) == sorted(poses) and all(np.array_equal(got[f], poses[f]) for f in poses)
+    # Without frame_T_world_ego the first camera row's T_world_ego of each frame is used.
+    rows = [{**r, "frame_T_world_ego": None} for r in labels.rows(SCENE)]
+    first = {}
+    for r in rows:
+        first.setdefault(r["frame_index"], r["T_world_ego"])
+    fallback = frame_poses_of(rows)
+    assert all(np.array_equal(fallback[f], np.asarray(first[f]).reshape(4, 4)) for f in first)

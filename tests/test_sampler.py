@@ -161,6 +161,7 @@ def test_batch_points_reproject_onto_their_pixels_with_the_adjusted_K(folders):
 
 def test_views_and_frames_follow_floor_48_over_v(folders):
     data = DVGTBatches([folders[0]])
+    assert data.labels[0]._scene_tables == {}  # the index holds a few columns, not the scene tables
     sampler = DVGTSampler(data, batches=300, seed=0)
     views = Counter()
     for plan in sampler:
