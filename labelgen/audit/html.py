@@ -72,7 +72,7 @@ table.rows td{white-space:nowrap}.bad{background:#fde2e1}.v-rejected{color:#b52a
 .view{position:fixed;top:0;right:0;bottom:0;width:min(1100px,96vw);overflow:auto;background:#fff;z-index:10;
 box-shadow:-4px 0 18px rgba(0,0,0,.3);padding:12px 20px;box-sizing:border-box}
 .view .ex{grid-template-columns:repeat(2,minmax(0,1fr))}.close{float:right;font-size:16px}
-.no-pictures,.note{background:#eef;padding:8px;border:1px solid #99c}table.fields td{white-space:normal;overflow-wrap:anywhere}
+.scroll td.l:first-child{white-space:nowrap}.no-pictures,.note{background:#eef;padding:8px;border:1px solid #99c}table.fields td{white-space:normal;overflow-wrap:anywhere}
 """
 
 
@@ -236,7 +236,10 @@ def _examples(ctx: AuditContext, fig: Figures) -> list[str]:
                 parts.append(f"<div class=warn>{_e(note)}</div>")
             caps = picture_captions(lg)
             if ex.index >= 0:
-                parts.append(f"<div><a class=row-link href='#row={ex.index}'>open row {ex.index}</a></div>")
+                parts.append(
+                    f"<div><a class=row-link href='#row={ex.index}'>open row {ex.index}</a> &middot; scene "
+                    f"{_scene_link(row['scene'])}</div>"
+                )
             parts.append("<div class=ex>")
             for kind, src in ef.srcs.items():
                 parts.append(
