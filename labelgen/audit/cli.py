@@ -29,6 +29,7 @@ class _Location(click.Path):
 Examples:
   labelgen audit /labels/nuscenes-mini
   labelgen audit /labels/nuscenes-mini --examples 6 --by scene
+  labelgen audit /labels/nuscenes-mini --pictures 500 --accepted-pictures 50
 """,
 )
 @click.argument("out", type=_Location(file_okay=False, exists=True))
@@ -42,8 +43,22 @@ Examples:
     show_default=True,
     help="Breakdown shown first and in the summary.",
 )
+@click.option(
+    "--pictures",
+    type=click.IntRange(0, None),
+    default=100,
+    show_default=True,
+    help="Rejected rows (most severe first) whose pictures the report draws, besides the worst examples.",
+)
+@click.option(
+    "--accepted-pictures",
+    type=click.IntRange(0, None),
+    default=20,
+    show_default=True,
+    help="Accepted rows, spread over the build, whose pictures the report draws.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def audit(out: str, examples: int, by: str, quiet: bool) -> None:
+def audit(out: str, examples: int, by: str, pictures: int, accepted_pictures: int, quiet: bool) -> None:
     """Write a failure-pattern report to OUT/audit/index.html and print a summary (OUT: a build folder)."""
     from labelgen.audit.report import run_audit
 
@@ -53,7 +68,14 @@ def audit(out: str, examples: int, by: str, quiet: bool) -> None:
         from labelgen.storage import mirror
 
         out = mirror(out, progress=not quiet, kind="outs")
-    result = run_audit(Path(out), examples=examples, by=by, progress=not quiet)
+    result = run_audit(
+        Path(out),
+        examples=examples,
+        by=by,
+        progress=not quiet,
+        pictures_rejected=pictures,
+        pictures_accepted=accepted_pictures,
+    )
     click.echo(result.summary)
 
 
