@@ -261,3 +261,17 @@ def test_audit_says_why_a_rule_is_not_applicable_and_shows_held_out_accuracy(bui
     assert "held out abs_rel=" in text and "in-sample abs_rel=" in text
     summary = json.loads((out / "audit" / "summary.json").read_text())
     assert any(x["rule"] == "low_overlap" and x["count"] for x in summary["not_applicable"])
+
+
+def test_audit_options_choose_how_many_rows_get_pictures(build, tmp_path):
+    out = tmp_path / "labels"
+    shutil.copytree(build, out)
+    args = [str(out), "--quiet", "--examples", "0", "--pictures", "1", "--accepted-pictures", "2"]
+    result = CliRunner().invoke(audit_cmd, args)
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "audit" / "summary.json").read_text())["pictures"] == {
+        "rows": 3,
+        "rejected": 1,
+        "accepted": 2,
+    }
+    assert len({p.name.split("_")[0] for p in (out / "audit" / "img").glob("row*_*.webp")}) == 3
