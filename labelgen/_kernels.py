@@ -1,8 +1,16 @@
-"""Compiled (numba) kernel of LiDAR -> sparse depth image: projection, z-buffer, see-through removal.
+"""Compiled (numba) kernels: LiDAR -> sparse depth image, plain ROE, PNG-16 rows, held-out errors.
 
 Public functions:
 
 * :func:`sparse_depth_kernel` -- world points of one camera -> sorted occupied pixels and float32 depths.
+* :func:`roe_plain_kernel`, :func:`wmedian_kernel` -- exact plain ROE by anchor descent and the lower
+  weighted median by selection (labelgen.align's fast path; its numpy functions are the reference).
+* :func:`png16_paeth_rows`, :func:`png16_paeth_depth` -- Paeth-filtered scanlines of a 16-bit grey PNG
+  (labelgen.manifests.codec's PNG writer), the latter quantising ``round(d * 256)`` on the way.
+* :func:`holdout_errors` -- ``abs_rel`` / ``delta1`` of a line on the held-out half of a split fit
+  (labelgen.filters.metrics), with numpy's pairwise sum.
+
+The LiDAR kernel:
 
 This is the fast path of :func:`labelgen.geometry.lidar_depth_sparse`; the numpy implementation
 (:func:`labelgen.geometry.lidar_depth_sparse_numpy`) is its reference, and the two give identical
@@ -35,7 +43,14 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["sparse_depth_kernel"]
+__all__ = [
+    "sparse_depth_kernel",
+    "roe_plain_kernel",
+    "wmedian_kernel",
+    "png16_paeth_rows",
+    "png16_paeth_depth",
+    "holdout_errors",
+]
 
 
 @numba.njit(cache=True, nogil=True)

@@ -17,6 +17,13 @@ Public:
 ``d`` is the model depth and ``l`` the LiDAR depth at the same pixels (1-D arrays, the caller selects
 the pixels; float32 is accepted, everything is computed in float64).
 
+Speed: plain ROE's anchor descent (the first step of :func:`roe_robust`, the whole of plain
+:func:`roe`, and every step of the robust descent) runs as the numba kernel
+:func:`labelgen._kernels.roe_plain_kernel`, with O(N) weighted medians by selection instead of sorts;
+``_roe_plain_numpy`` / ``_wmedian_index_numpy`` are the numpy reference it follows step by step
+(``tests/test_cost_align.py``: the same results to rounding). :func:`fit`'s ``start`` warm-starts the
+descent (the split fits of the metrics pass the image's scale): the same optimum in fewer steps.
+
 Conventions of every result:
 
 * ``residual`` is the mean weighted absolute residual ``sum_i w_i |s d_i + t - l_i| / points`` at the
