@@ -68,7 +68,6 @@ not provide it) fall back to ``T_world_ego`` of the frame's first camera row in 
 from __future__ import annotations
 
 import json
-import os
 import stat
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -83,7 +82,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from labelgen import rowfilter
+from labelgen import rowfilter, storage
 from labelgen.errors import LabelgenError
 from labelgen.geometry import SparseDepth, inv_T, unproject_depth
 from labelgen.manifests.codec import CodecError, CodecUnavailableError, decode_depth
@@ -335,9 +334,9 @@ class LabelSet:
         verify: bool = False,
         scenes: Iterable[str] | None = None,
     ) -> None:
-        self.out = Path(out)
-        self.image_root = None if image_root is None else Path(image_root)
-        manifest_path = self.out / MANIFEST_NAME
+        self.out = storage.location(out)  # a folder, or an s3:// URI (docs/storage.md)
+        self.image_root = None if image_root is None else storage.location(image_root)
+        manifest_path = storage.join(self.out, MANIFEST_NAME)
         try:
             self.manifest = load_manifest(self.out)
         except FileNotFoundError as exc:
@@ -390,20 +389,17 @@ class LabelSet:
                 self._verify_scene(sid)
 
     # -- opening and checking ---------------------------------------------------------------
-    def _check_file(self, path: Path, entry: dict[str, Any], what: str, verify: bool) -> None:
+    def _check_file(self, path: Path | str, entry: dict[str, Any], what: str, verify: bool) -> None:
         """A listed file: present with the listed size (one stat); with ``verify``, its sha256."""
-        try:
-            st = path.stat()
-        except FileNotFoundError:
-            st = None
-        if st is None or not stat.S_ISREG(st.st_mode):
+        size = _file_size(path)
+        if size is None:
             raise IntegrityError(
-                f"{path}: listed in {self.out / MANIFEST_NAME} but missing; re-run `labelgen build` on this "
-                f"folder (it resumes and rewrites the manifest)"
+                f"{path}: listed in {storage.join(self.out, MANIFEST_NAME)} but missing; re-run `labelgen build` on "
+                f"this folder (it resumes and rewrites the manifest)"
             )
-        if st.st_size != entry["bytes"]:
+        if size != entry["bytes"]:
             raise IntegrityError(
-                f"{path}: {st.st_size} bytes but the manifest records {entry['bytes']}; the {what} changed after the "
+                f"{path}: {size} bytes but the manifest records {entry['bytes']}; the {what} changed after the "
                 f"manifest was written (re-run `labelgen build` to rebuild its scene and rewrite the manifest)"
             )
         if verify and file_sha256(path) != entry["sha256"]:
@@ -415,10 +411,10 @@ class LabelSet:
     def _open_shard(self, entry: dict[str, Any], verdicts: dict[str, dict[str, Any]], verify: bool) -> _Shard:
         rel = entry["path"]
         scene = entry["scenes"][0]
-        path = self.out / rel
+        path = storage.join(self.out, rel)
         self._check_file(path, entry, "shard", verify)
         try:
-            pf = pq.ParquetFile(path)
+            pf = _parquet_file(path)
         except (OSError, pa.ArrowException) as exc:
             raise IntegrityError(
                 f"{path}: not a readable Parquet file ({exc}); delete it and re-run `labelgen build`"
@@ -454,7 +450,7 @@ class LabelSet:
                 f"this file: rewrite it with `labelgen manifest {self.out}` (if the shard itself changed, {rebuild})"
             )
         ventry = verdicts[scene]
-        vpath = self.out / ventry["path"]
+        vpath = storage.join(self.out, ventry["path"])
         self._check_file(vpath, ventry, "verdict table", verify)
         return _Shard(
             path=path,
@@ -476,15 +472,15 @@ class LabelSet:
     def _check_records(self) -> None:
         """The scenes of the manifest (built and failed) are exactly those with a record in
         ``OUT/records``: one directory listing, no record is read."""
-        manifest_path = self.out / MANIFEST_NAME
-        folder = self.out / RECORDS_DIR
-        try:
-            names = {e.name[: -len(".json")] for e in os.scandir(folder) if e.name.endswith(".json")}
-        except FileNotFoundError:
+        manifest_path = storage.join(self.out, MANIFEST_NAME)
+        folder = storage.join(self.out, RECORDS_DIR)
+        listing = storage.list_names(folder, ".json", hidden=True)
+        if not listing and not storage.is_dir(folder):
             raise ManifestError(
                 f"{folder}: missing; a build folder of schema version 2 has a record per scene next to "
-                f"{manifest_path.name} (an incomplete copy?): copy OUT/records too, or re-run `labelgen build`"
-            ) from None
+                f"{MANIFEST_NAME} (an incomplete copy?): copy OUT/records too, or re-run `labelgen build`"
+            )
+        names = {n[: -len(".json")] for n in listing}
         built = {shard_name(e["scenes"][0]): e["scenes"][0] for e in self.manifest["shards"]}
         failed = {shard_name(f["scene"]): f["scene"] for f in self.manifest.get("failed_scenes") or []}
         listed = {**built, **failed}
@@ -508,11 +504,11 @@ class LabelSet:
         hashes and thresholds, and the counts of the verdict table agree with the manifest."""
         shard = self._shards[sid]
         entry, ventry = shard.entry, shard.verdict_entry
-        rpath = self.out / RECORDS_DIR / f"{shard_name(shard.scene)}.json"
+        rpath = storage.join(self.out, RECORDS_DIR, f"{shard_name(shard.scene)}.json")
         redo = f"re-run `labelgen build` on {self.out} (it rebuilds the scene and rewrites the manifest)"
         rewrite = f"rewrite the manifest from the records with `labelgen manifest {self.out}`"
         try:
-            rec = json.loads(rpath.read_text())
+            rec = json.loads(storage.read_bytes(rpath))
         except (OSError, ValueError) as exc:
             raise IntegrityError(f"{rpath}: unreadable scene record ({exc}); delete it and {redo}") from None
         if not isinstance(rec, dict) or rec.get("scene") != shard.scene or rec.get("status") != "built":
@@ -525,8 +521,8 @@ class LabelSet:
                 value = listed.get(key)
                 if key in listed and recorded.get(key) != value:
                     raise ManifestError(
-                        f"{self.out / MANIFEST_NAME}: {what} entry of scene {shard.scene!r} has {key} "
-                        f"{_short(value)}, its record ({RECORDS_DIR}/{rpath.name}) says {_short(recorded.get(key))}; "
+                        f"{storage.join(self.out, MANIFEST_NAME)}: {what} entry of scene {shard.scene!r} has {key} "
+                        f"{_short(value)}, its record ({RECORDS_DIR}/{storage.name_of(rpath)}) says {_short(recorded.get(key))}; "
                         f"{rewrite}"
                     )
         label_sha = shard.meta.get("label_sha256")
@@ -551,8 +547,8 @@ class LabelSet:
         listed, judged = self.manifest.get("thresholds"), vmeta.get("thresholds")
         if vmeta.get("verdict_sha256") == self.manifest.get("verdict_sha256") and judged != listed:
             raise ManifestError(
-                f"{self.out / MANIFEST_NAME}: thresholds {_threshold_diff(listed, judged)} differ from those "
-                f"verdicts/{shard.verdict_path.name} was judged with under the same verdict_sha256; "
+                f"{storage.join(self.out, MANIFEST_NAME)}: thresholds {_threshold_diff(listed, judged)} differ from those "
+                f"verdicts/{storage.name_of(shard.verdict_path)} was judged with under the same verdict_sha256; "
                 f"{rewrite}"
             )
         errors: list[bool] = []
@@ -565,8 +561,8 @@ class LabelSet:
         for key, value in counts.items():
             if key in ventry and ventry[key] != value:
                 raise ManifestError(
-                    f"{self.out / MANIFEST_NAME}: verdict entry of scene {shard.scene!r} says {key} "
-                    f"{ventry[key]}, {shard.verdict_path.name} holds {value}; {redo}"
+                    f"{storage.join(self.out, MANIFEST_NAME)}: verdict entry of scene {shard.scene!r} says {key} "
+                    f"{ventry[key]}, {storage.name_of(shard.verdict_path)} holds {value}; {redo}"
                 )
 
     @contextmanager
@@ -589,7 +585,7 @@ class LabelSet:
     def _file(self, shard: int) -> pq.ParquetFile:
         pf = self._files.get(shard)
         if pf is None:
-            pf = self._files[shard] = pq.ParquetFile(self._shards[shard].path)
+            pf = self._files[shard] = _parquet_file(self._shards[shard].path)
         return pf
 
     def _scene_verdicts(self, sid: int, keys: pa.Table | None = None) -> _Verdicts:
@@ -603,7 +599,7 @@ class LabelSet:
         vpath = shard.verdict_path
         fix = f"re-judge with `labelgen build --out {self.out} --refilter`"
         try:
-            vf = pq.ParquetFile(vpath)
+            vf = _parquet_file(vpath)
         except (OSError, pa.ArrowException) as exc:
             raise ReaderError(f"{vpath}: not a readable Parquet file ({exc}); {fix}") from None
         meta = _labelgen_meta(vf, vpath)
@@ -839,11 +835,11 @@ class LabelSet:
         """Row groups Arrow's statistics pruning keeps for ``expr``; None when it cannot tell (the
         expression names a verdict column, which the shard does not hold)."""
         import pyarrow.dataset as ds
-        import pyarrow.fs as pafs
 
         shard = self._shards[sid]
         try:
-            fragment = ds.ParquetFileFormat().make_fragment(str(shard.path), filesystem=pafs.LocalFileSystem())
+            filesystem, where = storage.arrow_filesystem(shard.path)
+            fragment = ds.ParquetFileFormat().make_fragment(where, filesystem=filesystem)
             pieces = fragment.split_by_row_group(expr, schema=fragment.physical_schema)
         except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError):
             return None
@@ -996,7 +992,7 @@ class LabelSet:
         if data is None:
             path = self.image_path(row)
             try:
-                data = path.read_bytes()
+                data = storage.read_bytes(path)
             except OSError as exc:
                 raise ReaderError(
                     f"{path}: cannot read the image of scene {row['scene']} frame {row['frame_index']} "
@@ -1021,9 +1017,14 @@ class LabelSet:
                 raise ReaderError(
                     f"scene {row['scene']}: the shard records no dataset root; pass image_root= to LabelSet/Clips"
                 )
-            root = Path(recorded)
-            if not root.is_absolute():
+            root = storage.location(recorded)
+            if isinstance(root, Path) and not root.is_absolute() and isinstance(self.out, Path):
                 root = (self.out / root) if (self.out / root).exists() else root
+        if not isinstance(root, Path):  # a dataset root in an object store
+            rel = str(row["image_path"])
+            if rel.startswith("/") or ".." in rel.split("/"):
+                raise ReaderError(f"{root}: image path {rel!r} leaves the dataset root")
+            return storage.join(root, rel)
         try:
             return resolve_inside(root, row["image_path"], "image")
         except DatasetError as exc:
@@ -1171,7 +1172,24 @@ def frame_poses_of(rows: Iterable[Mapping[str, Any]]) -> dict[int, np.ndarray]:
     }
 
 
-def _labelgen_meta(pf: pq.ParquetFile, path: Path) -> dict[str, Any]:
+def _file_size(path: Path | str) -> int | None:
+    """Size of a regular file (local or an object); None when there is none."""
+    if isinstance(path, Path):
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            return None
+        return st.st_size if stat.S_ISREG(st.st_mode) else None
+    st = storage.stat(path)
+    return None if st is None else st.size
+
+
+def _parquet_file(path: Path | str) -> pq.ParquetFile:
+    """A Parquet file, local or an object (ranged reads of the footer and the column chunks asked for)."""
+    return pq.ParquetFile(path if isinstance(path, Path) else storage.open_input(path))
+
+
+def _labelgen_meta(pf: pq.ParquetFile, path: Path | str) -> dict[str, Any]:
     import json
 
     raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
