@@ -126,15 +126,24 @@ def test_a_build_into_s3_writes_what_a_local_build_writes(s3, world, reference):
     assert _remote_files(s3, "run-same") == folder_files(reference)
 
 
-@pytest.mark.parametrize("point", ["row_group", "rename", "record_rename", "manifest_rename"])
-def test_a_killed_build_resumes_against_the_bucket_to_identical_files(s3, world, reference, point):
-    prefix = f"run-kill-{point}"
+# One kill runs in the default suite, the others are marked slow (CI runs them: `pytest -m slow`).
+@pytest.mark.parametrize(
+    "point, workers",
+    [
+        pytest.param(p, w, id=f"{p}-w{w}", marks=() if (p, w) == ("rename", 1) else pytest.mark.slow)
+        for p, w in [("row_group", 1), ("rename", 1), ("record_rename", 1), ("manifest_rename", 1), ("rename", 2)]
+    ],
+)
+def test_a_killed_build_resumes_against_the_bucket_to_identical_files(s3, world, reference, point, workers):
+    prefix = f"run-kill-{point}-w{workers}"
     out = f"s3://{BUCKET}/{prefix}"
     nth = 1 if point.startswith("manifest") else 2
-    killed = _subprocess(_args(world, out), {"LABELGEN_FAULT": f"{point}:{nth}"})
-    assert killed.returncode != 0, f"the fault point {point} was never reached: {killed.stdout}"
+    killed = _subprocess(_args(world, out, "--workers", str(workers)), {"LABELGEN_FAULT": f"{point}:{nth}"})
+    # One worker: the build dies. Two: the dying worker's scene is retried and the build finishes.
+    survived = workers > 1 and killed.returncode == 0 and "retried" in killed.stdout
+    assert killed.returncode != 0 or survived, f"the fault point {point} was never reached: {killed.stdout}"
     partial = _keys(s3, prefix)
-    assert "manifest.json" not in partial, "the manifest is written last"
+    assert survived or "manifest.json" not in partial, "the manifest is written last"
     for key, body in partial.items():  # whatever is visible is complete
         if key.endswith(".parquet"):
             assert body[-4:] == b"PAR1", key
@@ -331,3 +340,83 @@ def test_audit_of_a_remote_build_writes_its_report_locally(s3, world, tmp_path, 
     assert (mirror / "audit" / "index.html").is_file()
     assert str(mirror / "audit" / "index.html") in result.output
     assert not [k for k in _keys(s3, "run-audit") if k.startswith("audit/")], "the report is not uploaded"
+
+
+_META = ["scene", "frame_index", "camera", "abs_rel", "delta1", "accepted", "reasons", "patterns"]
+
+
+def test_labelset_reads_a_remote_build_like_the_local_folder(s3, world, reference):
+    import numpy as np
+
+    from labelgen.reader import IntegrityError, LabelSet
+
+    out = f"s3://{BUCKET}/run-read"
+    assert CliRunner().invoke(cli, _args(world, out)).exit_code == 0
+    remote, local = LabelSet(out), LabelSet(reference)
+    rows = [{k: r[k] for k in _META} for r in remote.rows()]
+    assert rows == [{k: r[k] for k in _META} for r in local.rows()] and rows
+    first_r, first_l = next(iter(remote.rows())), next(iter(local.rows()))
+    np.testing.assert_array_equal(remote.decode_depth(first_r), local.decode_depth(first_l))
+    assert len(LabelSet(out, verify=True).manifest["shards"]) == 3
+    shard = remote.manifest["shards"][0]["path"]
+    size = remote.manifest["shards"][0]["bytes"]
+    _flip_object(s3, f"run-read/{shard}", size // 2)
+    with pytest.raises(IntegrityError, match="sha256"):
+        LabelSet(out, verify=True)
+
+
+def test_clips_read_a_remote_build(s3, world, reference):
+    torch = pytest.importorskip("torch")
+    from labelgen.torch import Clips
+
+    out = f"s3://{BUCKET}/run-clips"
+    assert CliRunner().invoke(cli, _args(world, out)).exit_code == 0
+    remote, local = Clips(out, frames=1, views=2, verify=True), Clips(reference, frames=1, views=2)
+    assert len(remote) == len(local) > 0
+    a, b = remote[0], local[0]
+    for key in ("images", "points", "valid"):
+        if key in b:
+            assert torch.equal(a[key], b[key]), key
+
+
+def test_reading_metric_rows_of_a_remote_build_does_not_download_its_blobs(s3, tmp_path, monkeypatch):
+    import s3fs
+
+    from labelgen.reader import LabelSet
+    from labelgen.synthetic import generate_world
+
+    root = Path(generate_world(tmp_path, scenes=1, samples=2, seed=3, width=640, height=384, inject=False).root)
+    out = f"s3://{BUCKET}/run-stream"
+    assert CliRunner().invoke(cli, _args(root, out)).exit_code == 0
+    fetched: list[int] = []
+    original = s3fs.core.S3File._fetch_range
+
+    def counting(self, start, end):
+        data = original(self, start, end)
+        fetched.append(len(data))
+        return data
+
+    monkeypatch.setattr(s3fs.core.S3File, "_fetch_range", counting)
+    labels = LabelSet(out)
+    rows = [(r["camera"], r["abs_rel"], r["accepted"]) for r in labels.rows()]
+    assert len(rows) == labels.manifest["totals"]["images"] > 0
+    listed = sum(e["bytes"] for e in labels.manifest["shards"]) + sum(e["bytes"] for e in labels.manifest["verdicts"])
+    assert 0 < sum(fetched) < listed / 4, (sum(fetched), listed)
+    fetched.clear()
+    labels.decode_depth(next(iter(labels.rows())))  # a blob is fetched when it is asked for
+    assert sum(fetched) > 0
+
+
+def test_a_local_build_copied_into_the_bucket_resumes_without_the_model(s3, world, reference):
+    for path in sorted(p for p in reference.rglob("*") if p.is_file()):
+        s3.upload_file(str(path), BUCKET, f"run-copied/{path.relative_to(reference).as_posix()}")
+    out = f"s3://{BUCKET}/run-copied"
+    result = CliRunner().invoke(cli, _args(world, out))
+    assert result.exit_code == 0, result.output
+    # Shards are re-hashed (their ETags were never recorded) and kept; verdict tables whose
+    # size/ETag are unknown are re-judged from the stored metrics (as for a local copy): the model never runs.
+    assert "0 built" in result.output and "rebuilt" not in result.output
+    objs = _keys(s3, "run-copied")
+    records = [json.loads(v) for k, v in objs.items() if k.startswith("records/")]
+    assert all(r["shard"].get("etag") for r in records), "the re-hashed shards' ETags are recorded"
+    assert _remote_files(s3, "run-copied") == folder_files(reference)
