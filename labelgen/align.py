@@ -878,12 +878,21 @@ def least_squares(
     return _finish(s, t, d, l, w, None)
 
 
-def _pair_lines(d: np.ndarray, l: np.ndarray, pairs: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Lines ``(s, t)`` with ``s > 0`` through ``pairs`` seeded random point pairs (a function of ``N`` only)."""
-    n = d.size
+@functools.lru_cache(maxsize=16)
+def _pair_indices(n: int, pairs: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The seeded point pairs of :func:`_pair_lines` for ``n`` points (cached: the eight split fits of
+    an image all have the same ``n``, and seeding a generator costs more than the draws)."""
     rng = np.random.default_rng(seed)
     i = rng.integers(0, n, pairs)
     j = rng.integers(0, n, pairs)
+    i.flags.writeable = False
+    j.flags.writeable = False
+    return i, j
+
+
+def _pair_lines(d: np.ndarray, l: np.ndarray, pairs: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Lines ``(s, t)`` with ``s > 0`` through ``pairs`` seeded random point pairs (a function of ``N`` only)."""
+    i, j = _pair_indices(d.size, int(pairs), int(seed))
     dd = d[j] - d[i]
     ok = dd != 0
     s = np.divide(l[j] - l[i], dd, out=np.zeros_like(dd), where=ok)
