@@ -370,24 +370,13 @@ def _key_less(x, i, j):
 
 
 @numba.njit(cache=True, nogil=True)
-def _wmedian_select(x, w, idx):
-    """Index ``k`` of the lower weighted median of ``x`` (weights ``w >= 0``): the first element in
-    (value, index) order whose cumulative weight reaches half the total. ``idx`` is an int64 scratch
-    buffer of at least ``x.size`` entries. Quickselect on (value, index) keys with a median-of-3
-    pivot, carrying the weight left of the current range: expected O(N); after ``~2 log2 N`` rounds
-    the remaining range is sorted outright (so the worst case is O(N log N))."""
-    n = x.size
-    for i in range(n):
-        idx[i] = i
-    total = 0.0
-    for i in range(n):
-        total += w[i]
-    half = 0.5 * total
-    lo = 0
-    hi = n - 1
-    acc = 0.0  # weight of the elements before idx[lo] in key order
+def _select_range(x, w, idx, lo, hi, acc, half):
+    """The first element of ``idx[lo:hi + 1]`` in (value, index) order at which ``acc`` (the weight of
+    everything before the range) plus the weights so far reaches ``half``; the last one if none does.
+    Quickselect with a median-of-3 pivot moved to ``idx[hi]``, carrying the weight left of the range:
+    expected O(N); after ``~2 log2 N`` rounds the rest is sorted outright (worst case O(N log N))."""
     rounds = 8
-    m = n
+    m = hi - lo + 1
     while m > 1:
         rounds += 2
         m >>= 1
@@ -397,7 +386,6 @@ def _wmedian_select(x, w, idx):
         a = idx[lo]
         b = idx[mid]
         c = idx[hi]
-        # median of three keys, moved to idx[hi]
         if _key_less(x, b, a):
             a, b = b, a
         if _key_less(x, c, b):
@@ -440,6 +428,73 @@ def _wmedian_select(x, w, idx):
         if acc >= half:
             return e
     return sub[order[order.size - 1]]
+
+
+@numba.njit(cache=True, nogil=True)
+def _wmedian_quickselect(x, w, idx):
+    n = x.size
+    total = 0.0
+    for i in range(n):
+        idx[i] = i
+        total += w[i]
+    return _select_range(x, w, idx, 0, n - 1, 0.0, 0.5 * total)
+
+
+@numba.njit(cache=True, nogil=True)
+def _wmedian_select(x, w, idx):
+    """Index ``k`` of the lower weighted median of ``x`` (weights ``w >= 0``): the first element in
+    (value, index) order whose cumulative weight reaches half the total. ``idx`` is an int64 scratch
+    buffer of at least ``x.size`` entries.
+
+    Above 512 points the median is bracketed first: 64 strided samples sorted by key give two keys
+    around the sample's 30 % and 70 % weight quantiles; one pass adds up the weight below the lower
+    key and collects the points between the two (~40 % of them); if the half-weight point falls
+    between, only those are selected from (:func:`_select_range`), else (an unlucky sample; it can
+    not be wrong, only slower) all points are. Below 512 points, selection from all of them."""
+    n = x.size
+    if n <= 512:
+        return _wmedian_quickselect(x, w, idx)
+    m = 64
+    step = n // m
+    samp = np.empty(m, np.int64)
+    for k in range(m):
+        samp[k] = k * step
+    order = np.argsort(x[samp], kind="mergesort")  # samples in key order (their indices ascend)
+    cs = np.empty(m)
+    acc = 0.0
+    for k in range(m):
+        acc += w[samp[order[k]]]
+        cs[k] = acc
+    if not acc > 0:
+        return _wmedian_quickselect(x, w, idx)
+    klo = 0
+    while klo < m - 1 and cs[klo] < 0.30 * acc:
+        klo += 1
+    khi = klo
+    while khi < m - 1 and cs[khi] < 0.70 * acc:
+        khi += 1
+    lo = samp[order[klo]]
+    hi = samp[order[khi]]
+    xlo = x[lo]
+    xhi = x[hi]
+    w_below = 0.0
+    w_in = 0.0
+    total = 0.0
+    cnt = 0
+    for i in range(n):
+        xi = x[i]
+        wi = w[i]
+        total += wi
+        if xi < xlo or (xi == xlo and i < lo):
+            w_below += wi
+        elif xi < xhi or (xi == xhi and i <= hi):
+            idx[cnt] = i
+            cnt += 1
+            w_in += wi
+    half = 0.5 * total
+    if not (w_below < half and half <= w_below + w_in):
+        return _wmedian_quickselect(x, w, idx)
+    return _select_range(x, w, idx, 0, cnt - 1, w_below, half)
 
 
 @numba.njit(cache=True, nogil=True)

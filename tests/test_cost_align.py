@@ -164,3 +164,20 @@ def test_holdout_errors_are_the_numpy_formula():
                 assert count == 0
             else:
                 assert (a_rel, d1) == want and count > 0
+
+
+def test_weighted_median_bracket_falls_back_when_the_sample_misleads():
+    """The strided sample (every ``n // 64``-th point) that brackets the median can be blind (zero
+    weight) or wrong (the weight sits on points it skips): the answer is still the reference's."""
+    rng = np.random.default_rng(5)
+    n = 6400
+    step = n // 64
+    x = rng.standard_normal(n)
+    w = np.ones(n)
+    w[::step] = 0.0  # the sample sees no weight
+    assert _kernels.wmedian_kernel(x, w) == align._wmedian_index_numpy(x, w)
+    w = np.full(n, 1e-6)
+    w[::step] = 1e-6
+    low = np.argsort(x)[: n // 10]
+    w[low[low % step != 0]] = 1.0  # nearly all weight on the smallest values, none of them sampled
+    assert _kernels.wmedian_kernel(x, w) == align._wmedian_index_numpy(x, w)
