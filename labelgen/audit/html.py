@@ -557,7 +557,8 @@ _SCRIPT = r"""
     return true;
   }
   function route() {
-    const h = decodeURIComponent(location.hash.slice(1));
+    let h = location.hash.slice(1);
+    try { h = decodeURIComponent(h); } catch (e) { /* a malformed address: use it as it is */ }
     let which = null;
     if (h.startsWith("row=") && showRow(Number(h.slice(4)))) which = rowView;
     else if (h.startsWith("scene=") && showScene(h.slice(6))) which = sceneView;
