@@ -358,6 +358,10 @@ def test_labelset_reads_a_remote_build_like_the_local_folder(s3, world, referenc
     first_r, first_l = next(iter(remote.rows())), next(iter(local.rows()))
     np.testing.assert_array_equal(remote.decode_depth(first_r), local.decode_depth(first_l))
     assert len(LabelSet(out, verify=True).manifest["shards"]) == 3
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(remote))  # as DataLoader workers get it: no open files carried
+    assert [{k: r[k] for k in _META} for r in copy.rows()] == rows
     shard = remote.manifest["shards"][0]["path"]
     size = remote.manifest["shards"][0]["bytes"]
     _flip_object(s3, f"run-read/{shard}", size // 2)
