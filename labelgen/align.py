@@ -819,6 +819,8 @@ def roe(
     through such a group are hard to exclude). The result is then the best line found, never worse than
     the local descent, and ``gap`` is the honest (larger) bound.
 
+    ``start`` (plain ROE only): a scale to start the descent from (see :func:`fit`); the same optimum.
+
     Returns an :class:`AlignResult`; see the module docstring for degenerate results.
     """
     try:

@@ -227,7 +227,11 @@ def _libdeflate() -> Any:
     global _DEFLATE
     if _DEFLATE is None:
         try:
-            from imagecodecs import deflate_encode
+            import imagecodecs
+
+            # a build of imagecodecs without libdeflate has the function but not the codec
+            ok = bool(getattr(getattr(imagecodecs, "DEFLATE", None), "available", False))
+            deflate_encode = imagecodecs.deflate_encode if ok else False
         except ImportError:
             deflate_encode = False
         _DEFLATE = deflate_encode
