@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 
 def nuscenes_build_args(root: Path, out: Path, *extra: str, model: str = "sim") -> list[str]:
     """``labelgen build`` arguments for a nuScenes-layout world at ``root`` into ``out`` (quiet)."""
-    base = ["build", "--dataset", "nuscenes", "--root", str(root), "--version", "v1.0-mini", "--model", model]
+    base = ["build", "--dataset", "nuscenes", "--root", str(root), "--dataset-version", "v1.0-mini", "--model", model]
     return [*base, "--out", str(out), "--quiet", *extra]
 
 

@@ -32,7 +32,7 @@ def injected_demo_build(tmp_path_factory) -> Path:
     base = tmp_path_factory.mktemp("demo")
     root = generate_world(base, scenes=1, samples=3, seed=0, inject=True).root
     out = base / "labels"
-    args = ["build", "--dataset", "nuscenes", "--root", str(root), "--version", "v1.0-mini", "--model", "sim"]
+    args = ["build", "--dataset", "nuscenes", "--root", str(root), "--dataset-version", "v1.0-mini", "--model", "sim"]
     result = CliRunner().invoke(cli, [*args, "--out", str(out), "--quiet"])
     assert result.exit_code == 0, result.output
     return out

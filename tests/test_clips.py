@@ -41,7 +41,7 @@ def world(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def build(world: Path) -> Path:
     out = world.parent / "labels"
-    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--version", "v1.0-mini", "--model", "sim"]
+    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--dataset-version", "v1.0-mini", "--model", "sim"]
     result = CliRunner().invoke(cli, [*args, "--out", str(out), "--quiet"])
     assert result.exit_code == 0, result.output
     return out

@@ -244,7 +244,7 @@ def test_missing_imagecodecs_is_one_clear_error(monkeypatch, tmp_path):
 def _build(world: Path, out: Path, codec: str) -> None:
     cfg = out.parent / f"{out.name}.toml"
     cfg.write_text(f'[output]\ndepth_codec = "{codec}"\n')
-    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--version", "v1.0-mini", "--model", "sim"]
+    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--dataset-version", "v1.0-mini", "--model", "sim"]
     result = CliRunner().invoke(cli, [*args, "--out", str(out), "--config", str(cfg), "--quiet"])
     assert result.exit_code == 0, result.output + repr(result.exception)
 

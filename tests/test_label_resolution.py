@@ -163,7 +163,7 @@ def _build(world: Path, out: Path, long_side: int) -> Path:
 
     cfg = out.parent / f"{out.name}.toml"
     cfg.write_text(f"[output]\nlabel_long_side = {long_side}\n")
-    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--version", "v1.0-mini", "--model", "sim"]
+    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--dataset-version", "v1.0-mini", "--model", "sim"]
     result = CliRunner().invoke(cli, [*args, "--config", str(cfg), "--out", str(out), "--quiet"])
     assert result.exit_code == 0, result.output
     return out

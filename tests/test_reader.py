@@ -95,7 +95,7 @@ def exact_affine_model(dataset_root=None, **_kw) -> ExactAffineModel:
 
 
 def _build(world: Path, out: Path, model: str, *extra: str) -> None:
-    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--version", "v1.0-mini"]
+    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--dataset-version", "v1.0-mini"]
     result = CliRunner().invoke(cli, [*args, "--model", model, "--out", str(out), "--quiet", *extra])
     assert result.exit_code == 0, result.output
 

@@ -144,7 +144,7 @@ def world(tmp_path_factory) -> Path:
 def _build(world: Path, out: Path, config: str = "") -> Path:
     from labelgen.cli import cli
 
-    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--version", "v1.0-mini", "--model", "sim"]
+    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--dataset-version", "v1.0-mini", "--model", "sim"]
     if config:
         (out.parent / f"{out.name}.toml").write_text(config)
         args += ["--config", str(out.parent / f"{out.name}.toml")]

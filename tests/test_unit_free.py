@@ -118,7 +118,7 @@ def _compare(a: Path, b: Path, dataset: str) -> tuple[int, list[str]]:
 
 
 REAL_SETS = [
-    ("nuscenes", "nuscenes", ("--version", "v1.0-mini")),
+    ("nuscenes", "nuscenes", ("--dataset-version", "v1.0-mini")),
     ("kitti", "kitti_raw", ("--option", "stride=1")),
     ("ddad", "ddad", ("--option", "stride=1")),
 ]
@@ -150,8 +150,8 @@ def test_depth_and_disparity_exports_get_identical_verdicts_on_the_demo_world(
 ):
     world = injected_demo_build.parent / "world"
     assert (world / "truth").is_dir()
-    a = _build(tmp_path / "depth", "nuscenes", world, exports["depth-mask"], "--version", "v1.0-mini")
-    b = _build(tmp_path / "disp", "nuscenes", world, exports["disp-mask"], "--version", "v1.0-mini")
+    a = _build(tmp_path / "depth", "nuscenes", world, exports["depth-mask"], "--dataset-version", "v1.0-mini")
+    b = _build(tmp_path / "disp", "nuscenes", world, exports["disp-mask"], "--dataset-version", "v1.0-mini")
     n, notes = _compare(a, b, "nuscenes")
     with capsys.disabled():
         print(f"\ndemo world: {n} images, identical verdicts; near a threshold: {notes or 'none'}")
@@ -411,7 +411,7 @@ def _reset_counts() -> None:
 
 
 def _plain_build(world: Path, out: Path, cfg: Path):
-    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--version", "v1.0-mini", "--model", MODEL]
+    args = ["build", "--dataset", "nuscenes", "--root", str(world), "--dataset-version", "v1.0-mini", "--model", MODEL]
     return CliRunner().invoke(cli, [*args, "--out", str(out), "--quiet", "--config", str(cfg)])
 
 
