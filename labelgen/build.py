@@ -92,10 +92,20 @@ def selection(req: BuildRequest, adapter: Any) -> dict[str, Any]:
     return {
         "dataset": req.dataset,
         "version": req.version,
-        "split": req.split,
+        "split": _split_identity(req, adapter),
         "options": adapter.effective_options(),
         "data": adapter.data_identity(),
     }
+
+
+def _split_identity(req: BuildRequest, adapter: Any) -> str | None:
+    """The split as it enters the label hash: the adapter's canonical name where it has one
+    (``--split VAL`` and ``--split val`` are one split), and ``None`` for "every scene", whether
+    that was asked for by name (``--split all``) or by leaving the option out."""
+    canonical = getattr(adapter, "split_name", None)
+    if canonical is None:
+        return req.split
+    return None if canonical == "all" else canonical
 
 
 def select_scenes(
@@ -206,7 +216,7 @@ def run_build(
         req = replace(req, root=str(storage.mirror(str(req.root), progress=show_progress)))
     adapter = scene_task.open_adapter(req)
     scenes = select_scenes(adapter, req.scenes, req.limit, req.part)
-    _refuse_other_dataset(out, req)
+    _refuse_other_dataset(out, req, scenes)
     fingerprint = model_fingerprint(
         req.model, dataset_root=req.root, model_spec=req.model_spec, load=lambda: scene_task.open_model(req)
     )
@@ -272,14 +282,23 @@ def _claim_scenes(out: Path | str, plan: BuildPlan, label_sha: str) -> list[str]
     return [sid for sid, _ in elsewhere]
 
 
-def _refuse_other_dataset(out: Path | str, req: BuildRequest) -> None:
+def _refuse_other_dataset(out: Path | str, req: BuildRequest, scenes: list[Scene]) -> None:
+    """Refuse to write into a folder that holds labels of another dataset, or of another split of
+    this one (a train folder with val scenes in it is a leak nobody sees later)."""
     if req.overwrite:
         return
+    splits = {s.split for s in scenes if s.split is not None}
     for rec in iter_records(out):
         if rec.get("dataset") not in (None, req.dataset):
             raise LabelgenError(
                 f"{out}: holds labels of dataset {rec['dataset']!r} (scene {rec['scene']}), not {req.dataset!r}; "
                 "use another --out (or --overwrite to write into it anyway)"
+            )
+        if splits and rec.get("split") is not None and rec["split"] not in splits:
+            raise LabelgenError(
+                f"{out}: holds labels of split {rec['split']!r} (scene {rec['scene']}), not "
+                f"{', '.join(sorted(map(repr, splits)))}; use another --out per split "
+                "(or --overwrite to write into it anyway)"
             )
 
 

@@ -211,12 +211,32 @@ def test_build_with_a_split_writes_its_name_skips_the_rest_and_hashes_it(world, 
     assert every["label_sha256"] != manifest["label_sha256"]  # the split is in the label hash
     assert every["selection"]["split"] is None and manifest["selection"]["split"] == "val"
 
-    # Another split into the same folder relabels (label hash), it never mixes in the old rows' split.
+    # Another split into the same folder is refused: a val folder must not end up holding other scenes.
     result = _build(world, tmp_path / "val", "--split", "mini_val")
+    assert result.exit_code != 0
+    assert "holds labels of split 'val' (scene scene-0003), not 'mini_val'; use another --out per split" in (
+        result.output
+    )
+    assert set(pq.read_table(tmp_path / "val" / "shards").column("split").to_pylist()) == {"val"}
+    # ... unless asked for, and then the scenes are relabelled under the new split.
+    result = _build(world, tmp_path / "val", "--split", "mini_val", "--overwrite")
     assert result.exit_code == 0, result.output
     assert set(pq.read_table(tmp_path / "val" / "shards" / "scene-0103.parquet").column("split").to_pylist()) == {
         "mini_val"
     }
+
+
+def test_split_all_by_name_is_the_default_and_split_names_ignore_case(world, tmp_path) -> None:
+    assert _build(world, tmp_path / "default").exit_code == 0
+    named = _build(world, tmp_path / "default", "--split", "ALL")
+    assert named.exit_code == 0, named.output
+    assert "0 built, 5 resumed" in named.output  # nothing relabelled
+    a = json.loads((tmp_path / "default" / "manifest.json").read_text())
+    assert a["selection"]["split"] is None and a["totals"]["scenes"] == 5
+    assert _build(world, tmp_path / "val", "--split", "val").exit_code == 0
+    upper = _build(world, tmp_path / "val", "--split", "VAL")
+    assert upper.exit_code == 0 and "0 built, 2 resumed" in upper.output, upper.output
+    assert json.loads((tmp_path / "val" / "manifest.json").read_text())["selection"]["split"] == "val"
 
 
 def test_build_with_an_unknown_split_fails_with_the_known_ones(world, tmp_path) -> None:
