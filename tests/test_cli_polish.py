@@ -465,3 +465,17 @@ def test_the_world_records_the_generator_parameters_the_demo_compares(demo):
     assert recorded == world_parameters(scenes=1, samples=1, seed=0, inject=True)
     assert recorded != world_parameters(scenes=1, samples=1, seed=0, inject=False)
     assert recorded["parameters"]["ego_body"] is True  # the default follows inject
+
+
+def test_onnx_cuda_n_passes_the_gpu_number_to_onnxruntime(monkeypatch):
+    import onnxruntime as ort
+
+    from labelgen.depth.onnx_backend import default_providers
+    from labelgen.depth.spec import ModelSpecError
+
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert default_providers("cuda:1") == [("CUDAExecutionProvider", {"device_id": 1}), "CPUExecutionProvider"]
+    assert default_providers("cuda") == ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    assert default_providers("auto") == ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    with pytest.raises(ModelSpecError, match="cuda:N"):
+        default_providers("cuda:x")

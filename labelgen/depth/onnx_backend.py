@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -28,22 +29,29 @@ __all__ = ["OnnxDepthModel", "default_providers"]
 _INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "tensor(double)": np.float64}
 
 
-def default_providers(device: str = "auto") -> list[str]:
-    """Execution providers for ``device``: "auto" = CUDA when onnxruntime has it, else CPU; "cpu"; "cuda"."""
+def default_providers(device: str = "auto") -> list[str | tuple[str, dict[str, Any]]]:
+    """Execution providers for ``device``: "auto" = CUDA when onnxruntime has it, else CPU; "cpu";
+    "cuda" (the default GPU) or "cuda:N" (GPU N, passed to onnxruntime as the CUDA provider's
+    ``device_id``)."""
     import onnxruntime as ort
 
     available = ort.get_available_providers()
     if device == "cpu":
         return ["CPUExecutionProvider"]
-    if device.startswith("cuda"):
+    if device == "cuda" or device.startswith("cuda:"):
         if "CUDAExecutionProvider" not in available:
             raise ModelLoadError(
                 f"device {device!r} asked for, but onnxruntime has no CUDAExecutionProvider (available: {available}); "
                 "install onnxruntime-gpu or use --device cpu"
             )
-        return ["CUDAExecutionProvider", "CPUExecutionProvider"]
+        if device == "cuda":
+            return ["CUDAExecutionProvider", "CPUExecutionProvider"]
+        index = device.split(":", 1)[1]
+        if not index.isdigit():
+            raise ModelSpecError(f"device {device!r}: expected cuda:N with a GPU number N (e.g. cuda:1)")
+        return [("CUDAExecutionProvider", {"device_id": int(index)}), "CPUExecutionProvider"]
     if device != "auto":
-        raise ModelSpecError(f"device must be 'auto', 'cpu' or 'cuda', got {device!r}")
+        raise ModelSpecError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}")
     return (
         ["CUDAExecutionProvider", "CPUExecutionProvider"]
         if "CUDAExecutionProvider" in available
