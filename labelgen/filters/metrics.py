@@ -333,14 +333,15 @@ def compute_metrics(
     if not isinstance(lidar, SparseDepth):
         lidar = np.asarray(lidar)
     abs_rel, delta1 = depth_errors(aligned, lidar)
+    g = grey(image)  # once for both image metrics (each takes a grey image as is)
     out = {
         "overlap": None if mask_source == "none" else overlap(mask, lidar),
         "abs_rel": abs_rel,
         "delta1": delta1,
         "lidar_points": len(lidar) if isinstance(lidar, SparseDepth) else int(np.count_nonzero(lidar > 0)),
         "uv_spread": uv_spread(lidar),
-        "exposure": exposure(image),
-        "sharpness": sharpness(image),
+        "exposure": exposure(g),
+        "sharpness": sharpness(g),
     }
     if model_depth is not None and alignment is not None and fit is not None:
         d, lid = fit_pixels(model_depth, mask, lidar)
