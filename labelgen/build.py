@@ -91,11 +91,18 @@ def selection(req: BuildRequest, adapter: Any) -> dict[str, Any]:
     (defaults included) and an identity of its input files (survives moving the root)."""
     return {
         "dataset": req.dataset,
-        "version": req.version,
+        "version": _version_identity(req, adapter),
         "split": _split_identity(req, adapter),
         "options": adapter.effective_options(),
         "data": adapter.data_identity(),
     }
+
+
+def _version_identity(req: BuildRequest, adapter: Any) -> str | None:
+    """The dataset version as it enters the label hash: the one the adapter reads (its default when
+    none was given), so ``--dataset-version v1.0-mini`` and leaving out that default are one build."""
+    effective = getattr(adapter, "version", None)
+    return req.version if effective is None else str(effective)
 
 
 def _split_identity(req: BuildRequest, adapter: Any) -> str | None:

@@ -160,7 +160,12 @@ def _deprecated_version(ctx: click.Context, param: click.Parameter, value: str |
     callback=_deprecated_version,
     help="Deprecated spelling of --dataset-version (kept so old command lines still work).",
 )
-@click.option("--split", default=None, help="Dataset split, where the adapter has splits.")
+@click.option(
+    "--split",
+    default=None,
+    help="Dataset split (default: all scenes). nuScenes: all, train, val, test, mini_train, mini_val (the official "
+    "scene lists); DDAD: train, val, ...; Waymo, OpenScene: a split folder; `labelgen datasets` lists each adapter's.",
+)
 @click.option(
     "--model", help="Depth model: PATH.onnx, onnx:PATH, torchscript:PATH, moge:PATH, python:MOD:FACTORY or sim."
 )
@@ -185,7 +190,7 @@ def _deprecated_version(ctx: click.Context, param: click.Parameter, value: str |
     "--config", "config_path", default=None, type=click.Path(dir_okay=False), help="Config TOML overriding defaults."
 )
 @click.option("--scenes", multiple=True, help="Only these scene ids (repeatable).")
-@click.option("--limit", type=click.IntRange(min=0), default=None, help="At most N scenes.")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="At most N scenes (N >= 1).")
 @click.option(
     "--workers",
     type=WORKERS,
@@ -495,11 +500,27 @@ def _demo_world_reusable(out: Path, world_args: dict, overwrite: bool) -> bool:
         return False
     old = {"seed": existing.get("seed"), **(existing.get("parameters") or {})}
     new = {"seed": wanted["seed"], **wanted["parameters"]}
-    diff = [f"{k} {old.get(k)!r}, not {v!r}" for k, v in new.items() if old.get(k) != v]
+    diff = [d for k, v in new.items() if old.get(k) != v and (d := _world_difference(k, old.get(k), v))]
     raise BuildFolderError(
         f"{world}: holds a synthetic world of other parameters ({'; '.join(diff)}); run with --overwrite to "
         "regenerate it and rebuild OUT/labels, or choose another --out"
     )
+
+
+# How the demo's options set the recorded world parameters (the rest are the generator's fixed values).
+_DEMO_FLAGS = {"scenes": "--scenes", "samples": "--samples", "seed": "--seed"}
+
+
+def _world_difference(key: str, old: object, new: object) -> str:
+    """One recorded world parameter that differs, in the demo's own option names where it has one
+    ("" for ``ego_body``, which follows ``--no-inject``)."""
+    if key in _DEMO_FLAGS:
+        return f"it was made with {_DEMO_FLAGS[key]} {old}, not {new}"
+    if key == "inject":
+        return "it was made with --no-inject" if not old else "it was made without --no-inject"
+    if key == "ego_body":
+        return ""
+    return f"generator {key} {old!r}, not {new!r} (another labelgen version)"
 
 
 def _names(names: list[str], at_most: int = 5) -> str:

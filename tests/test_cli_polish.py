@@ -397,13 +397,17 @@ def test_demo_refuses_a_world_of_other_parameters_naming_overwrite(demo, tmp_pat
     out = _copy(demo[0], tmp_path / "demo")
     before = _world_state(out / "world")
     labels_before = _world_state(out / "labels")
-    for extra, what in ((["--samples", "2"], "samples 1, not 2"), (["--seed", "7"], "seed 0, not 7")):
+    for extra, what in (
+        (["--samples", "2"], "it was made with --samples 1, not 2"),
+        (["--seed", "7"], "it was made with --seed 0, not 7"),
+    ):
         result = CliRunner().invoke(cli, ["demo", "--out", str(out), "--scenes", "1", "--samples", "1", *extra])
         assert result.exit_code == 2, result.output
         (line,) = _lines(result.output)
         assert "holds a synthetic world of other parameters" in line and what in line and "--overwrite" in line
     result = CliRunner().invoke(cli, ["demo", "--out", str(out), "--samples", "1", "--no-inject"])
-    assert result.exit_code == 2 and "inject True, not False" in result.output
+    assert result.exit_code == 2 and "it was made without --no-inject" in result.output
+    assert "ego_body" not in result.output  # follows --no-inject: not an option of its own
     assert _world_state(out / "world") == before and _world_state(out / "labels") == labels_before
 
 
@@ -479,3 +483,17 @@ def test_onnx_cuda_n_passes_the_gpu_number_to_onnxruntime(monkeypatch):
     assert default_providers("auto") == ["CUDAExecutionProvider", "CPUExecutionProvider"]
     with pytest.raises(ModelSpecError, match="cuda:N"):
         default_providers("cuda:x")
+
+
+def test_onnx_device_without_cuda_is_not_blamed_on_the_model_file(tmp_path, monkeypatch):
+    import onnxruntime as ort
+
+    from labelgen.depth.onnx_backend import OnnxDepthModel
+    from labelgen.depth.spec import ModelLoadError
+
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CPUExecutionProvider"])
+    path = tmp_path / "m.onnx"
+    path.write_bytes(b"not even onnx")
+    with pytest.raises(ModelLoadError) as err:
+        OnnxDepthModel(path, device="cuda")
+    assert "no CUDAExecutionProvider" in str(err.value) and "truncated" not in str(err.value)

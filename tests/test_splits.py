@@ -252,3 +252,20 @@ def test_labelgen_datasets_names_the_nuscenes_splits() -> None:
     assert result.exit_code == 0, result.output
     nuscenes = result.output.split("\nkitti")[0]
     assert "--split all (default) or an official scene list: train, val, test, mini_train, mini_val" in nuscenes
+
+
+def test_the_default_dataset_version_by_name_is_the_same_build(world, tmp_path) -> None:
+    # The label hash holds the table folder the adapter reads, not the option as typed: writing out
+    # the default (v1.0-mini) resumes a build that left it out, and the other way round.
+    assert _build(world, tmp_path / "o").exit_code == 0
+    named = _build(world, tmp_path / "o", "--dataset-version", "v1.0-mini")
+    assert named.exit_code == 0 and "0 built, 5 resumed" in named.output, named.output
+    again = _build(world, tmp_path / "o")
+    assert again.exit_code == 0 and "0 built, 5 resumed" in again.output, again.output
+    assert json.loads((tmp_path / "o" / "manifest.json").read_text())["selection"]["version"] == "v1.0-mini"
+
+
+def test_a_missing_table_folder_names_the_option_to_pass(world, tmp_path) -> None:
+    result = _build(world, tmp_path / "o", "--dataset-version", "v1.0-trainval")
+    assert result.exit_code != 0
+    assert "pass --dataset-version for another table folder, e.g. v1.0-mini" in result.output

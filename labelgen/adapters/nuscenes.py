@@ -230,7 +230,8 @@ class NuScenesAdapter(Adapter):
         if not path.is_file():
             raise DatasetError(
                 f"{path} not found: is --root the nuScenes root containing {self.version}/? "
-                f"(pass --version for another table folder, e.g. v1.0-trainval)"
+                f"(pass --dataset-version for another table folder, e.g. "
+                f"{'v1.0-mini' if self.version != 'v1.0-mini' else 'v1.0-trainval'})"
             )
         return path
 
@@ -347,8 +348,12 @@ class NuScenesAdapter(Adapter):
                 f"nuScenes split {self.split_name!r} (the official list of {len(self._in_split)} scenes, in "
                 f"{folder}) lists no scene of {self._table_path('scene')} ({len(records)} scene(s), e.g. {examples}): "
                 "this root is not that part of nuScenes (a synthetic world or a custom sample has its own scene "
-                f"names); build it with split all (the default), or read the table folder {folder} "
-                "(--dataset-version) of a nuScenes root"
+                "names); build it with split all (the default)"
+                + (
+                    ""
+                    if folder == self.version
+                    else f", or read the table folder {folder} (--dataset-version {folder}) of a nuScenes root"
+                )
             )
         return kept
 

@@ -94,10 +94,9 @@ class OnnxDepthModel(BatchedDepthRunner):
         opts.intra_op_num_threads = intra_op_threads or _default_threads()
         opts.inter_op_num_threads = 1
         opts.log_severity_level = 3  # errors only: ORT's shape-inference warnings are noise in a build log
+        providers = providers or default_providers(device)  # a device error is not the file's fault
         try:
-            self.session = ort.InferenceSession(
-                str(self.path), sess_options=opts, providers=providers or default_providers(device)
-            )
+            self.session = ort.InferenceSession(str(self.path), sess_options=opts, providers=providers)
         except Exception as e:  # onnxruntime raises its own pybind error types (InvalidProtobuf, Fail, ...)
             raise ModelLoadError(
                 f"{self.path}: onnxruntime cannot load this model ({type(e).__name__}: {e}); "
