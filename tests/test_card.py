@@ -167,7 +167,9 @@ def test_features_are_generated_from_the_schema(monkeypatch) -> None:
     text = render_card(_manifest())
     for c in LABEL_COLUMNS + VERDICT_COLUMNS:
         rows = [line for line in text.splitlines() if line.startswith(f"| `{c.name}` |")]
-        assert rows and any(c.doc.replace("|", "\\|") in r and f"| {c.role} |" in r for r in rows), c.name
+        assert rows and all(f"| {c.role} |" in r for r in rows), c.name
+        if c.name not in ("split", "patterns"):  # those two say more (test below)
+            assert any(c.doc.replace("|", "\\|") in r for r in rows), c.name
     assert "| `K` | list<float64>[9] | geometry | px |" in text
     assert "| `reasons` | list<string> | verdict |" in text
     import pyarrow as pa
@@ -175,6 +177,35 @@ def test_features_are_generated_from_the_schema(monkeypatch) -> None:
     extra = Column("new_metric", pa.float64(), "metric", "1", "a metric added to the schema")
     monkeypatch.setattr(card_mod, "LABEL_COLUMNS", (*LABEL_COLUMNS, extra))
     assert "| `new_metric` | float64 | metric | 1 | a metric added to the schema |" in render_card(_manifest())
+
+
+def _row_of(text: str, name: str) -> str:
+    rows = [line for line in text.splitlines() if line.startswith(f"| `{name}` |")]
+    assert len(rows) == 1, name
+    return rows[0]
+
+
+def test_patterns_list_every_pattern_of_the_filter_and_split_names_the_table_folder(monkeypatch) -> None:
+    from labelgen.filters import rules
+
+    text = render_card(_manifest())
+    row = _row_of(text, "patterns")
+    assert "a..e" not in row
+    for p, name in rules.PATTERN_NAMES.items():
+        assert f"`{p}` {name}" in row, p
+    assert "`alignment_collapse`" in row and "`far_depth_outliers`" in row  # collapse's rules
+    # taken from the filter's definitions, not a list of its own
+    monkeypatch.setitem(rules.PATTERN_NAMES, "f", "a new pattern")
+    assert "`f` a new pattern" in _row_of(render_card(_manifest()), "patterns")
+    split = _row_of(text, "split")
+    assert "adapter's split" not in split and "table folder" in split and "`v1.0-mini`" in split
+    assert "in this build `mini_val`" in _row_of(render_card(_manifest(split="mini_val")), "split")
+
+
+def test_counts_are_singular_for_one() -> None:
+    text = render_card(_manifest(totals={"scenes": 1, "images": 1, "accepted": 1, "rejected": 0, "errors": 0}))
+    assert ": 1 scene, 1 image." in text and "1 scenes" not in text
+    assert ": 2 scenes, 24 images." in render_card(_manifest())
 
 
 def test_depth_encoding_names_each_columns_codec_and_the_join_key() -> None:
@@ -238,7 +269,8 @@ def test_build_writes_the_card_with_the_manifest(build) -> None:
     assert text == render_card(manifest, {"depth": "png16", "lidar_depth": "sparse-u16"})
     meta = _front_matter(text)
     assert meta["license"] == "apache-2.0" and "synthetic" in meta["tags"]
-    assert f"{manifest['totals']['scenes']} scenes, {manifest['totals']['images']} images" in text
+    n_sc, n_im = manifest["totals"]["scenes"], manifest["totals"]["images"]
+    assert f"{n_sc} scene{'s' * (n_sc != 1)}, {n_im} image{'s' * (n_im != 1)}" in text
 
 
 def test_manifest_command_refilter_and_upgrade_keep_the_card_current(build, tmp_path) -> None:

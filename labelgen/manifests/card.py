@@ -88,10 +88,38 @@ def _cell(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
 
 
-def _feature_table(columns: tuple[Column, ...]) -> list[str]:
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def _patterns_doc() -> str:
+    """The ``patterns`` column's meaning, listing every pattern the filter can attribute (from
+    :data:`labelgen.filters.rules.PATTERN_NAMES`, so a new pattern shows up here)."""
+    from labelgen.filters.rules import PATTERN_NAMES, RULE_PATTERNS
+
+    def rules_of(p: str) -> str:
+        return ", ".join(f"`{r}`" for r, ps in RULE_PATTERNS.items() if p in ps)
+
+    items = "; ".join(f"`{p}` {name} (rules {rules_of(p)})" for p, name in PATTERN_NAMES.items())
+    return (
+        f"the failure patterns a rejection is attributed to: {items}. (a)-(e) are DVGT's; `collapse` is "
+        "labelgen's own (labelgen docs/filters.md)"
+    )
+
+
+def _split_doc(split: str | None) -> str:
+    here = f"; in this build `{split}`" if split else ""
+    return (
+        "the split the build selected (`labelgen build --split`); with the default split (nuScenes' `all`) it is "
+        f"the table folder, e.g. `v1.0-mini`, not a train/val name (labelgen docs/splits.md){here}"
+    )
+
+
+def _feature_table(columns: tuple[Column, ...], docs: dict[str, str] | None = None) -> list[str]:
+    """The features of ``columns``; ``docs`` replaces a column's generic meaning (by name)."""
     lines = ["| column | type | role | unit | meaning |", "|---|---|---|---|---|"]
     for c in columns:
-        doc = c.doc + (" (never null)" if c.required else "")
+        doc = (docs or {}).get(c.name, c.doc) + (" (never null)" if c.required else "")
         lines.append(f"| `{c.name}` | {_type_name(c.type)} | {c.role} | {_cell(c.unit)} | {_cell(doc.strip())} |")
     return lines
 
@@ -186,7 +214,7 @@ def render_card(manifest: Mapping[str, Any], codecs: Mapping[str, str] | None = 
         "",
         f"Dense metric depth labels for the camera images of **{source}**"
         + (f" ({version}" + (f", split `{split}`" if split and split != version else "") + ")" if version else "")
-        + f": {scenes} scenes, {images} images. Each image has the aligned dense depth of a monocular depth model",
+        + f": {_plural(scenes, 'scene')}, {_plural(images, 'image')}. Each image has the aligned dense depth of a monocular depth model",
         "(scale and shift fitted to the projected LiDAR), the projected LiDAR itself, the camera geometry, the",
         "alignment and quality metrics, and a filter verdict. Written by",
         f"[labelgen](https://pypi.org/project/labelgen/) {manifest.get('labelgen_version', '')} "
@@ -281,11 +309,11 @@ def render_card(manifest: Mapping[str, Any], codecs: Mapping[str, str] | None = 
         "row-major 4x4 `T_<to>_<from>` (`p_to = T @ p_from`); cameras use OpenCV axes (x right, y down, z forward);",
         "timestamps are microseconds.",
         "",
-        *_feature_table(LABEL_COLUMNS),
+        *_feature_table(LABEL_COLUMNS, {"split": _split_doc(split)}),
         "",
         f"Config `verdicts` (`verdicts/*.parquet`), one row per label row ({len(VERDICT_COLUMNS)} columns):",
         "",
-        *_feature_table(VERDICT_COLUMNS),
+        *_feature_table(VERDICT_COLUMNS, {"patterns": _patterns_doc()}),
         "",
     ]
     text = "\n".join(front + body)
