@@ -172,8 +172,16 @@ def write_manifest(out: Path | str, manifest: dict[str, Any]) -> Path | str:
 def write_verdicts_state(out: Path, manifest: dict[str, Any]) -> Path:
     """Write ``OUT/audit/verdicts_state.js``: the current verdicts' fingerprint and totals as a
     script the audit page loads with ``<script src>`` (works from ``file://``, where a page may not
-    fetch local files), so a report opened after a re-judge shows that it is stale."""
-    state = {"verdicts_fingerprint": verdicts_fingerprint(manifest), "totals": manifest.get("totals") or {}}
+    fetch local files), so a report opened after a re-judge shows that it is stale. With the
+    thresholds' hash (``verdict_sha256``) and the rule and pattern counts, the page can say what
+    changed when the totals did not."""
+    state = {
+        "verdicts_fingerprint": verdicts_fingerprint(manifest),
+        "totals": manifest.get("totals") or {},
+        "verdict_sha256": manifest.get("verdict_sha256"),
+        "rules": manifest.get("rules") or {},
+        "patterns": manifest.get("patterns") or {},
+    }
     text = f"window.labelgenVerdicts = {json.dumps(state, sort_keys=True)};\n"
     path = Path(out) / "audit" / VERDICTS_STATE_NAME
     atomic_write_bytes(path, text.encode())
