@@ -1,6 +1,6 @@
 """How the command line reports errors: one line for what the user can fix, a traceback for bugs.
 
-Public: :class:`CliError`, :class:`LabelgenGroup`, :class:`LabelgenCommand`,
+Public: :class:`CliError`, :class:`LabelgenGroup`, :class:`LabelgenCommand`, :class:`LocalFolder`,
 :func:`reported_errors`, :data:`EXIT_USER_ERROR`.
 
 :class:`labelgen.errors.LabelgenError` (every error whose message names the file or key and the
@@ -15,6 +15,7 @@ the ``labelgen`` group (:class:`LabelgenGroup`) applies it around every subcomma
 from __future__ import annotations
 
 import errno
+import re
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import IO, Any
@@ -23,7 +24,7 @@ import click
 
 from labelgen.errors import LabelgenError, os_error_message
 
-__all__ = ["EXIT_USER_ERROR", "CliError", "LabelgenCommand", "LabelgenGroup", "reported_errors"]
+__all__ = ["EXIT_USER_ERROR", "CliError", "LabelgenCommand", "LabelgenGroup", "LocalFolder", "reported_errors"]
 
 EXIT_USER_ERROR = 2
 
@@ -71,3 +72,26 @@ class LabelgenGroup(click.Group):
     def invoke(self, ctx: click.Context) -> Any:
         with reported_errors():
             return super().invoke(ctx)
+
+
+_URI = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+
+
+class LocalFolder(click.Path):
+    """An existing local folder (``click.Path(file_okay=False, exists=True)``) for a command that
+    reads only local builds: an object-store URI (``s3://...``) is one line saying so and how to
+    copy the build, not click's ``Directory ... does not exist``."""
+
+    def __init__(self, command: str) -> None:
+        super().__init__(file_okay=False, exists=True)
+        self.command = command
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if isinstance(value, str) and _URI.match(value) and not value.startswith("file://"):
+            local = "./" + (value.rstrip("/").rsplit("/", 1)[-1] or "build")
+            raise CliError(
+                f"{value}: `labelgen {self.command}` reads a local build folder, not object storage; copy the build "
+                f"first (e.g. `aws s3 sync {value} {local}`) and run `labelgen {self.command} {local}` "
+                f"(`labelgen ls`, `verify` and `audit` read {value} as it is)"
+            )
+        return super().convert(value, param, ctx)

@@ -340,7 +340,8 @@ class LabelSet:
         try:
             self.manifest = load_manifest(self.out)
         except FileNotFoundError as exc:
-            raise ReaderError(str(exc)) from None
+            reason = storage.missing_reason(self.out) if storage.is_uri(self.out) else None
+            raise ReaderError(f"{manifest_path}: no manifest; {reason}" if reason else str(exc)) from None
         except ValueError as exc:
             raise ReaderError(f"{manifest_path}: not valid JSON ({exc}); rebuild the manifest") from None
         try:

@@ -3,8 +3,8 @@
 Public: :func:`is_uri`, :func:`location`, :func:`join`, :func:`relative`, :func:`name_of`,
 :func:`parent_of`, :func:`read_bytes`, :func:`open_input`, :func:`arrow_filesystem`, :func:`stat`, :func:`exists`,
 :func:`is_dir`, :func:`list_names`, :func:`delete`, :func:`upload`, :func:`put_bytes`,
-:func:`create_if_absent`, :func:`remote_fs`, :func:`cache_dir`, :func:`mirror`, :class:`Stat`,
-:class:`ConditionalWriteUnsupported`.
+:func:`create_if_absent`, :func:`missing_reason`, :func:`remote_fs`, :func:`cache_dir`, :func:`mirror`,
+:class:`Stat`, :class:`ConditionalWriteUnsupported`.
 
 A *location* is either a :class:`pathlib.Path` (local: every function here is a thin wrapper of
 ``os``/``pathlib``, and local builds keep their write path unchanged) or a URI string
@@ -17,6 +17,12 @@ An object store has no rename, but an object becomes visible only complete (one 
 completion of a multipart upload), so a writer builds the file locally and uploads it once: the
 writers in :mod:`labelgen.manifests.shards` do that. :func:`create_if_absent` is an exclusive
 create (``O_CREAT|O_EXCL`` locally, a conditional PUT ``If-None-Match: *`` on S3).
+
+Errors of a remote store: a missing object is a ``FileNotFoundError`` naming the URI (or the
+``None``/``False``/``[]`` the function documents); anything else the store raises (an endpoint
+that does not answer, refused credentials, a denied request: botocore's and aiohttp's exceptions,
+which are not all ``OSError``) becomes one :class:`~labelgen.errors.StorageError` naming the URI,
+what was being done and what to check, which the command line prints as one line.
 """
 
 from __future__ import annotations
@@ -52,6 +58,7 @@ __all__ = [
     "upload",
     "put_bytes",
     "create_if_absent",
+    "missing_reason",
     "remote_fs",
     "cache_dir",
     "mirror",
@@ -136,13 +143,50 @@ def _missing(uri: str) -> LabelgenError:
     )
 
 
-def _remote_error(exc: Exception, uri: str, doing: str) -> StorageError:
-    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    hint = (
-        "check the bucket name, the credentials (AWS_ACCESS_KEY_ID / AWS_PROFILE) and, for an S3-compatible "
-        "store, AWS_ENDPOINT_URL"
-    )
-    return StorageError(f"{uri}: {doing} failed ({type(exc).__name__}: {text}); {hint}", path=uri)
+# Top-level packages whose exceptions are the store's (botocore's EndpointConnectionError,
+# NoCredentialsError and ClientError are not OSError); matched by module name, so that botocore
+# is never imported here.
+_STORE_PACKAGES = frozenset(
+    {"botocore", "aiobotocore", "boto3", "aiohttp", "s3fs", "fsspec", "urllib3", "requests", "gcsfs", "adlfs", "azure"}
+)
+_CONNECT_ERRORS = ("EndpointConnectionError", "ConnectionError", "ClientConnectorError", "ConnectTimeoutError")
+_CREDENTIAL_ERRORS = ("NoCredentialsError", "PartialCredentialsError", "CredentialRetrievalError")
+
+
+def _is_store_error(exc: BaseException) -> bool:
+    return any(cls.__module__.split(".", 1)[0] in _STORE_PACKAGES for cls in type(exc).__mro__)
+
+
+def _remote_error(exc: BaseException, uri: str, doing: str) -> StorageError:
+    """One line: the URI, what was being done, the store's error (first line) and what to check."""
+    name = type(exc).__name__
+    text = " ".join(str(exc).split()) or name
+    if len(text) > 300:
+        text = text[:297] + "..."
+    names = {cls.__name__ for cls in type(exc).__mro__}
+    endpoint = os.environ.get("AWS_ENDPOINT_URL") or os.environ.get("AWS_ENDPOINT_URL_S3")
+    if names & set(_CONNECT_ERRORS) or isinstance(exc, (ConnectionError, TimeoutError)):
+        where = f"AWS_ENDPOINT_URL={endpoint}" if endpoint else "the store (no AWS_ENDPOINT_URL is set: AWS S3)"
+        hint = f"could not reach the store; check that {where} is right and the store is running and reachable"
+    elif names & set(_CREDENTIAL_ERRORS):
+        hint = "no usable credentials; set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, or AWS_PROFILE"
+    elif isinstance(exc, PermissionError):
+        hint = "access denied; check the credentials (AWS_ACCESS_KEY_ID / AWS_PROFILE) and the bucket's permissions"
+    else:
+        hint = (
+            "check the bucket name, the credentials (AWS_ACCESS_KEY_ID / AWS_PROFILE) and, for an S3-compatible "
+            "store, AWS_ENDPOINT_URL"
+        )
+    return StorageError(f"{uri}: {doing} failed ({name}: {text}); {hint}", path=uri)
+
+
+def _translated(exc: BaseException, uri: str, doing: str) -> BaseException:
+    """What to raise for ``exc``, raised by the store while ``doing``: a :class:`StorageError` for
+    an ``OSError`` or an exception of the store's packages (botocore's are not ``OSError``);
+    labelgen's own errors and anything else (a bug) as they are."""
+    if isinstance(exc, LabelgenError) or not (isinstance(exc, OSError) or _is_store_error(exc)):
+        return exc
+    return _remote_error(exc, uri, doing)
 
 
 @dataclass(frozen=True)
@@ -175,8 +219,8 @@ def read_bytes(loc: Location) -> bytes:
         return fs.cat_file(path)
     except FileNotFoundError:
         raise FileNotFoundError(loc) from None
-    except OSError as exc:
-        raise _remote_error(exc, loc, "reading") from None
+    except Exception as exc:
+        raise _translated(exc, loc, "reading") from None
 
 
 def open_input(loc: Location, sequential: bool = False) -> IO[bytes]:
@@ -192,8 +236,8 @@ def open_input(loc: Location, sequential: bool = False) -> IO[bytes]:
         return fs.open(path, "rb", cache_type="none")
     except FileNotFoundError:
         raise FileNotFoundError(loc) from None
-    except OSError as exc:
-        raise _remote_error(exc, loc, "opening") from None
+    except Exception as exc:
+        raise _translated(exc, loc, "opening") from None
 
 
 def arrow_filesystem(loc: Location) -> tuple[Any, str]:
@@ -220,8 +264,8 @@ def stat(loc: Location) -> Stat | None:
         info = fs.info(path, refresh=True) if _takes_refresh(fs) else fs.info(path)
     except FileNotFoundError:
         return None
-    except OSError as exc:
-        raise _remote_error(exc, loc, "stat") from None
+    except Exception as exc:
+        raise _translated(exc, loc, "reading the size and ETag") from None
     if info.get("type") == "directory":
         return None
     return _remote_stat(info)
@@ -244,8 +288,28 @@ def is_dir(loc: Location) -> bool:
         return bool(fs.ls(path, detail=False, refresh=True) if _takes_refresh(fs) else fs.ls(path, detail=False))
     except FileNotFoundError:
         return False
-    except OSError as exc:
-        raise _remote_error(exc, loc, "listing") from None
+    except Exception as exc:
+        raise _translated(exc, loc, "listing") from None
+
+
+def missing_reason(loc: Location) -> str | None:
+    """Why the folder (or prefix) ``loc`` holds nothing, in words for an error message: on an
+    object store ``"bucket 'b' does not exist ..."`` or ``"no objects below s3://b/p (no such
+    prefix in bucket 'b')"``, locally ``"no such folder"``; ``None`` when it exists. Only for
+    error paths: on a store it costs a request or two."""
+    if isinstance(loc, Path):
+        return None if loc.is_dir() else "no such folder"
+    if is_dir(loc):
+        return None
+    fs, path = remote_fs(loc)
+    bucket = path.strip("/").split("/", 1)[0]
+    try:
+        fs.info(bucket)
+    except FileNotFoundError:
+        return f"bucket {bucket!r} does not exist (check the bucket name and AWS_ENDPOINT_URL, or create the bucket)"
+    except Exception as exc:
+        raise _translated(exc, loc, "looking up the bucket") from None
+    return f"no objects below {loc} (no such prefix in bucket {bucket!r})"
 
 
 def list_names(folder: Location, suffix: str = "", hidden: bool = False) -> list[str]:
@@ -263,8 +327,8 @@ def list_names(folder: Location, suffix: str = "", hidden: bool = False) -> list
             entries = fs.ls(path, detail=True, **kw)
         except FileNotFoundError:
             return []
-        except OSError as exc:
-            raise _remote_error(exc, folder, "listing") from None
+        except Exception as exc:
+            raise _translated(exc, folder, "listing") from None
         names = [e["name"].rstrip("/").rsplit("/", 1)[-1] for e in entries if e.get("type") != "directory"]
     return sorted(n for n in names if n.endswith(suffix) and (hidden or not n.startswith(".")))
 
@@ -282,8 +346,8 @@ def delete(loc: Location) -> None:
         fs.rm_file(path)
     except FileNotFoundError:
         pass
-    except OSError as exc:
-        raise _remote_error(exc, loc, "deleting") from None
+    except Exception as exc:
+        raise _translated(exc, loc, "deleting") from None
 
 
 def upload(local: Path, uri: str) -> Stat:
@@ -292,8 +356,8 @@ def upload(local: Path, uri: str) -> Stat:
     fs, path = remote_fs(uri)
     try:
         fs.put_file(str(local), path)
-    except OSError as exc:
-        raise _remote_error(exc, uri, "uploading") from None
+    except Exception as exc:
+        raise _translated(exc, uri, "uploading") from None
     st = stat(uri)
     if st is None or st.size != os.path.getsize(local):
         raise StorageError(f"{uri}: the upload did not leave an object of {os.path.getsize(local)} bytes; re-run")
@@ -305,8 +369,8 @@ def put_bytes(uri: str, data: bytes) -> Stat:
     fs, path = remote_fs(uri)
     try:
         fs.pipe_file(path, data)
-    except OSError as exc:
-        raise _remote_error(exc, uri, "writing") from None
+    except Exception as exc:
+        raise _translated(exc, uri, "writing") from None
     st = stat(uri)
     if st is None or st.size != len(data):
         raise StorageError(f"{uri}: the write did not leave an object of {len(data)} bytes; re-run")
@@ -333,10 +397,10 @@ def create_if_absent(loc: Location, data: bytes) -> bool:
         return False
     except (TypeError, NotImplementedError) as exc:  # a filesystem without mode="create"
         raise _unsupported(loc, exc) from None
-    except OSError as exc:
+    except Exception as exc:
         if "NotImplemented" in str(exc) or "not implemented" in str(exc).lower():
             raise _unsupported(loc, exc) from None
-        raise _remote_error(exc, loc, "exclusive create") from None
+        raise _translated(exc, loc, "exclusive create") from None
     return True
 
 
@@ -365,8 +429,8 @@ def _walk(uri: str) -> Iterator[tuple[str, Stat]]:
     base = base.rstrip("/")
     try:
         found = fs.find(base, detail=True)
-    except OSError as exc:
-        raise _remote_error(exc, uri, "listing") from None
+    except Exception as exc:
+        raise _translated(exc, uri, "listing") from None
     for name, info in sorted(found.items()):
         if info.get("type") == "directory":
             continue
@@ -435,10 +499,8 @@ def mirror(uri: str, dest: Path | None = None, progress: bool = True, kind: str 
                 if tmp.stat().st_size != st.size:
                     raise StorageError(f"{uri}/{rel}: downloaded {tmp.stat().st_size} bytes, expected {st.size}")
                 os.replace(tmp, local)
-            except OSError as exc:
-                if isinstance(exc, StorageError):
-                    raise
-                raise _remote_error(exc, f"{uri}/{rel}", "downloading") from None
+            except Exception as exc:
+                raise _translated(exc, f"{uri}/{rel}", "downloading") from None
             finally:
                 tmp.unlink(missing_ok=True)
             files[rel] = {"size": st.size, "etag": st.etag}

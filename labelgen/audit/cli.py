@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from labelgen.cli_errors import LabelgenCommand
+from labelgen.cli_errors import LabelgenCommand, LocalFolder
 from labelgen.storage import is_uri, location
 
 __all__ = ["audit", "verify", "inspect_cmd", "ls"]
@@ -117,7 +117,7 @@ Examples:
   labelgen inspect /labels/mini --scene scene-0061 --verdict rejected --save /tmp/look
 """,
 )
-@click.argument("out", type=click.Path(file_okay=False, exists=True))
+@click.argument("out", type=LocalFolder("inspect"))
 @click.option("--scene", default=None, help="Scene id (as in the shard rows; without it the scenes are listed).")
 @click.option("--frame", type=int, default=None, help="Frame index (default: the scene's first frame).")
 @click.option("--camera", default=None, help="Camera name (default: every camera of the frame).")

@@ -64,7 +64,8 @@ def scene_counts(out: storage.Location) -> list[SceneCounts]:
     :class:`~labelgen.manifests.store.FolderSchemaError` naming ``labelgen upgrade``."""
     out = storage.location(out)
     if not storage.is_dir(out):
-        raise BuildFolderError(f"{out}: no such folder; give the --out folder of a `labelgen build`")
+        reason = storage.missing_reason(out) or "no such folder"
+        raise BuildFolderError(f"{out}: {reason}; give the --out folder of a `labelgen build`")
     path = storage.join(out, "manifest.json")
     if storage.is_dir(storage.join(out, RECORDS_DIR)):
         scenes = []

@@ -50,6 +50,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from labelgen import storage
+from labelgen.errors import StorageError
 from labelgen.manifests.codec import CodecError, decode_depth
 from labelgen.manifests.manifest import MANIFEST_NAME
 from labelgen.manifests.schema import KEY, VERDICT_FIELDS, shard_schema, verdict_schema
@@ -199,8 +200,16 @@ def _load_manifest(out: Path | str, report: VerifyReport) -> dict[str, Any] | No
     try:
         manifest = json.loads(storage.read_bytes(storage.join(out, MANIFEST_NAME)))
     except FileNotFoundError:
-        report.problem(MANIFEST_NAME, "missing; is this a labelgen build folder? (`labelgen build` writes it)")
+        reason = storage.missing_reason(out)
+        report.problem(
+            MANIFEST_NAME,
+            f"missing: {reason}"
+            if reason
+            else "missing; is this a labelgen build folder? (`labelgen build` writes it)",
+        )
         return None
+    except StorageError:  # the store could not be reached or refused: one line on the command line
+        raise
     except (OSError, ValueError) as exc:
         report.problem(MANIFEST_NAME, f"unreadable JSON ({exc}); rebuild it with `labelgen build`")
         return None

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import click
 
-from labelgen.cli_errors import LabelgenCommand
+from labelgen.cli_errors import LabelgenCommand, LocalFolder
 
 __all__ = ["calibrate"]
 
@@ -27,7 +27,7 @@ Examples:
   labelgen build --out /labels/nuscenes --config calibrated.toml --refilter
 """,
 )
-@click.argument("out", type=click.Path(file_okay=False, exists=True))
+@click.argument("out", type=LocalFolder("calibrate"))
 @click.option(
     "--drop",
     "drops",
