@@ -275,3 +275,53 @@ def test_audit_options_choose_how_many_rows_get_pictures(build, tmp_path):
         "accepted": 2,
     }
     assert len({p.name.split("_")[0] for p in (out / "audit" / "img").glob("row*_*.webp")}) == 3
+
+
+def test_a_disabled_threshold_is_shown_as_disabled_in_the_table_and_on_its_plots(build, report, monkeypatch):
+    """The default scale and shift bounds are +-inf (off): the report says so, not "unknown"."""
+    from labelgen.audit import plots
+    from labelgen.audit.data import build_context
+
+    ctx = build_context(build, examples=0)
+    assert ctx.thresholds["nuscenes"]["scale_min"] == -np.inf and ctx.thresholds["nuscenes"]["shift_max"] == np.inf
+    rows = {(r["rule"], r["threshold"].split()[0]): r for r in ctx.sensitivity_rows}
+    for rule, key, value in (("scale_out_of_bounds", "scale_min", "-inf"), ("shift_out_of_bounds", "shift_max", "inf")):
+        r = rows[(rule, key)]
+        assert r["threshold"] == f"{key} = {value}: disabled (±inf)" and r["rejects"] == 0, r
+        assert r["detail"].startswith("off: this bound never fires")
+    assert not any("unknown" in r["threshold"] for r in ctx.sensitivity_rows)
+    assert "scale_min = -inf: disabled (±inf)" in report.read_text()
+    # the plots say it where the line would be
+    labels: list[str] = []
+
+    def capture(fig) -> bytes:
+        labels.extend(ax.get_xlabel() for ax in fig.axes)
+        return b"png"
+
+    monkeypatch.setattr(plots, "to_png", capture)
+    (scale,) = [sp for sp in ctx.sensitivities if sp.rule == "scale_out_of_bounds"]
+    plots.sensitivity_png(scale)
+    assert "scale_min = -inf: disabled (±inf), never fires" in labels[0]
+    assert "scale_max = inf: disabled (±inf), never fires" in labels[1]
+    (abs_rel,) = [sp for sp in ctx.sensitivities if sp.rule == "high_abs_rel"]
+    labels.clear()
+    plots.sensitivity_png(abs_rel)
+    assert labels == ["abs_rel_max (abs_rel)"]  # an active threshold: its line, no note
+    labels.clear()
+    plots.histogram_png(ctx.alignment["scale"])
+    assert "scale_min = -inf, scale_max = inf: disabled (never fire)" in labels[0]
+
+
+def test_counts_of_one_are_singular(build, report):
+    from labelgen.audit.data import plural
+
+    assert (plural(1, "rejected image"), plural(0, "scene"), plural(2, "error")) == (
+        "1 rejected image",
+        "0 scenes",
+        "2 errors",
+    )
+    text = report.read_text()
+    assert not re.search(r"\b1 (rejected images|scenes|samples|rows)\b", text)
+    counts = json.loads((build / "audit" / "summary.json").read_text())["counts"]
+    for p, n in counts["patterns"].items():
+        assert f": {plural(n, 'rejected image')}</h3>" in text, p

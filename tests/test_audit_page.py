@@ -254,6 +254,7 @@ def test_the_stale_banner_appears_after_a_refilter_changes_the_verdicts(browser,
 
     out = copy_build(build, tmp_path / "labels")
     assert CliRunner().invoke(cli, ["audit", str(out), "--quiet"]).exit_code == 0
+    old = json.loads((out / "manifest.json").read_text())["totals"]
     page = out / "audit" / "index.html"
     _open(browser, page)
     banner = browser.find_element(By.ID, "stale-banner")
@@ -267,6 +268,8 @@ def test_the_stale_banner_appears_after_a_refilter_changes_the_verdicts(browser,
     banner = browser.find_element(By.ID, "stale-banner")
     assert banner.is_displayed() and banner.get_attribute("data-state") == "stale"
     assert "stale" in banner.text and f"now {manifest['totals']['accepted']} accepted" in banner.text
+    assert f"this report shows {old['accepted']} accepted, {old['rejected']} rejected" in banner.text
+    assert "The thresholds changed (verdict hash" in banner.text
     assert f"labelgen audit {out}" in banner.text
     # a new audit is current again
     assert CliRunner().invoke(cli, ["audit", str(out), "--quiet"]).exit_code == 0
@@ -277,3 +280,36 @@ def test_the_stale_banner_appears_after_a_refilter_changes_the_verdicts(browser,
     _open(browser, page)
     banner = browser.find_element(By.ID, "stale-banner")
     assert banner.is_displayed() and banner.get_attribute("data-state") == "unknown"
+
+
+def test_the_stale_banner_says_what_changed_when_the_counts_did_not(browser, build, tmp_path, monkeypatch):
+    """A re-judge that changes only which rules fired: the banner names the rule counts and the new
+    thresholds' hash instead of two equal totals; paths in the page are absolute, the title names
+    the build's parent folder."""
+    from selenium.webdriver.common.by import By
+
+    out = copy_build(build, tmp_path / "d" / "labels")
+    monkeypatch.chdir(tmp_path)
+    assert CliRunner().invoke(cli, ["audit", "d/labels", "--quiet"]).exit_code == 0  # a relative path, as typed
+    before = json.loads((out / "manifest.json").read_text())
+    cfg = tmp_path / "loose.toml"
+    cfg.write_text("[filter.nuscenes]\nabs_rel_max = 100.0\n")  # high_abs_rel off; low_delta1 rejects the same rows
+    result = CliRunner().invoke(cli, ["build", "--out", "d/labels", "--refilter", "--config", str(cfg), "--quiet"])
+    assert result.exit_code == 0, result.output
+    after = json.loads((out / "manifest.json").read_text())
+    assert after["totals"] == before["totals"] and after["rules"] != before["rules"]  # the case this test is about
+    page = out / "audit" / "index.html"
+    _open(browser, page)
+    banner = browser.find_element(By.ID, "stale-banner")
+    assert banner.is_displayed() and banner.get_attribute("data-state") == "stale"
+    text = banner.text
+    t = after["totals"]
+    assert f"the same counts ({t['accepted']} accepted, {t['rejected']} rejected, {t['errors']} errors)" in text
+    assert "this report shows" not in text
+    n = before["rules"]["high_abs_rel"]
+    assert f"the rules that fired changed (high_abs_rel: {n} \u2192 0)" in text, text
+    assert f"verdict hash {before['verdict_sha256'][:12]} \u2192 {after['verdict_sha256'][:12]}" in text
+    absolute = str(out.resolve())
+    assert text.endswith(f"Re-run: labelgen audit {absolute}")
+    assert f"Build {absolute} " in browser.find_element(By.TAG_NAME, "main").text
+    assert browser.title == "labelgen audit: d/labels"

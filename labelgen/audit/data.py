@@ -337,6 +337,8 @@ class Histogram:
     # the finite values of the accepted and of the rejected rows (error rows are in neither)
     accepted: np.ndarray = field(default_factory=lambda: np.zeros(0))
     rejected: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # the thresholds set to +-inf (disabled: they never fire), as (key, dataset, value): no line is drawn
+    disabled: list[tuple[str, str, float]] = field(default_factory=list)
 
 
 @dataclass
@@ -450,6 +452,29 @@ def _threshold_lines(keys: tuple[str, ...], thr_by_ds: dict[str, dict[str, float
     ]
 
 
+def plural(n: int, word: str) -> str:
+    """``1 rejected image``, ``2 rejected images`` (``word`` singular; a plain ``s`` makes the plural)."""
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def _disabled(keys: tuple[str, ...], thr_by_ds: dict[str, dict[str, float]]) -> list[tuple[str, str, float]]:
+    """The thresholds among ``keys`` set to +-inf (disabled), as (key, dataset, value)."""
+    return [
+        (key, ds, float(thr[key]))
+        for ds, thr in sorted(thr_by_ds.items())
+        for key in keys
+        if key in thr and math.isinf(thr[key])
+    ]
+
+
+def disabled_text(items: list[tuple[str, str, float]], several_datasets: bool) -> str:
+    """``scale_min = -inf, scale_max = inf: disabled (never fire)`` for a plot's note ("" for none)."""
+    if not items:
+        return ""
+    names = ", ".join(f"{k} = {v:g}" + (f" ({ds})" if several_datasets else "") for k, ds, v in items)
+    return f"{names}: disabled (never fire{'s' if len(items) == 1 else ''})"
+
+
 def _histograms(table: pa.Table, thr_by_ds: dict[str, dict[str, float]]) -> list[Histogram]:
     keys_of: dict[str, tuple[tuple[str, ...], str]] = {}
     for r in RULES_TABLE:
@@ -473,6 +498,7 @@ def _histograms(table: pa.Table, thr_by_ds: dict[str, dict[str, float]]) -> list
                 several_datasets=len(thr_by_ds) > 1,
                 accepted=values[fin & acc],
                 rejected=values[fin & rej],
+                disabled=_disabled(keys, thr_by_ds),
             )
         )
     return out
@@ -539,9 +565,27 @@ def _sensitivities(
                             "detail": _quantile_detail(values, sk, other),
                         }
                     )
+                elif active is not None and math.isinf(active):
+                    # what the rule alone rejects with this bound off (a range's other bound may still fire)
+                    a_now = int(sensitivity(values, sk, np.array([active]), other, others)[0][0])
+                    rows.append(
+                        {
+                            "rule": r.id,
+                            "dataset": ds,
+                            "threshold": f"{key} = {active:g}: disabled (±inf)",
+                            "rejects": a_now,
+                            "detail": "off: this bound never fires; " + _quantile_detail(values, sk, other),
+                        }
+                    )
                 else:
                     rows.append(
-                        {"rule": r.id, "dataset": ds, "threshold": f"{key} unknown", "rejects": "-", "detail": ""}
+                        {
+                            "rule": r.id,
+                            "dataset": ds,
+                            "threshold": f"{key} unknown",
+                            "rejects": "-",
+                            "detail": "the manifest's config sets no value for it",
+                        }
                     )
                 panels.append(SensitivityPanel(ds, key, grid, alone, total, active, a_now))
             subplots.append((key, panels))
@@ -606,6 +650,7 @@ def _alignment(table: pa.Table, thr_by_ds: dict[str, dict[str, float]]) -> dict[
                 several_datasets=len(thr_by_ds) > 1,
                 accepted=values[fin & acc],
                 rejected=values[fin & rej],
+                disabled=_disabled(r.threshold_keys, thr_by_ds),
             )
     out.update(points=_num(table, "points"), residual=_num(table, "residual"), accepted=acc, rejected=rej)
     return out
@@ -786,7 +831,7 @@ def build_context(
     if by not in ("camera", "scene", "dataset"):
         raise ValueError(f"--by must be camera, scene or dataset, not {by!r}")
     t0 = time.perf_counter()
-    out = Path(out)
+    out = Path(out).resolve()  # absolute: the page's header, banner and commands work from any folder
     manifest, warnings = load_manifest(out)
     table, metas = load_rows(out, SCALAR_COLUMNS, manifest=manifest, progress=progress)
     for m in metas:
@@ -821,7 +866,7 @@ def build_context(
     model = manifest.get("model") or {}
     return AuditContext(
         out=out,
-        title=f"labelgen audit: {out.name or out}",
+        title=f"labelgen audit: {out.parent.name}/{out.name}" if out.parent.name else f"labelgen audit: {out}",
         datasets=datasets,
         model=" ".join(str(model.get(k)) for k in ("backend", "name", "file") if model.get(k)) or "-",
         config_sha256=str(manifest.get("label_sha256") or manifest.get("config_sha256") or "-"),

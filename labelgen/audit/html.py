@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from labelgen.audit.data import METRICS, PATTERN_NAMES, AuditContext, not_applicable_rows
+from labelgen.audit.data import METRICS, PATTERN_NAMES, AuditContext, not_applicable_rows, plural
 from labelgen.filters.rules import RULE_PATTERNS, RULES_TABLE
 
 __all__ = ["Figures", "ExampleFigures", "render_html", "picture_captions"]
@@ -182,7 +182,8 @@ def _distributions(ctx: AuditContext, fig: Figures) -> list[str]:
     parts.append(
         "</div><h2 id=sensitivity>Threshold sensitivity</h2><p>Images each rule would reject as its threshold "
         "moves (solid: the rule alone; dashed: with every other rule as it is). The dot marks the active "
-        "threshold.</p><div class=grid>"
+        "threshold; a threshold set to &plusmn;inf is disabled (off: it never fires), its plot has no dot and says "
+        "so.</p><div class=grid>"
     )
     parts += [f"<img src='{_e(src)}' alt='sensitivity of {_e(rule)}'>" for rule, src in fig.sensitivity]
     parts.append(
@@ -211,7 +212,9 @@ def _examples(ctx: AuditContext, fig: Figures) -> list[str]:
     for p, name in PATTERN_NAMES.items():
         items = ctx.examples.get(p, [])
         figs = fig.examples.get(p, [])
-        parts.append(f"<h3 id='examples-{p}'>({p}) {_e(name)}: {c['patterns'].get(p, 0)} rejected images</h3>")
+        parts.append(
+            f"<h3 id='examples-{p}'>({p}) {_e(name)}: {plural(c['patterns'].get(p, 0), 'rejected image')}</h3>"
+        )
         if not items:
             parts.append("<p>No image has this pattern.</p>")
         for k, ex in enumerate(items):
@@ -287,14 +290,19 @@ def _page_data(ctx: AuditContext, fig: Figures, made_for: str | None) -> str:
         "patterns": dict(PATTERN_NAMES),
         "pictures": pictures,
         "no_pictures": (
-            f"No pictures for this row: the report draws {n_pic} rows (the worst {ctx.n_examples} per pattern, "
-            f"the {pol.get('rejected', 0)} most severe rejected rows, {pol.get('accepted', 0)} accepted rows spread "
+            f"No pictures for this row: the report draws {plural(n_pic, 'row')} (the worst {ctx.n_examples} per "
+            f"pattern, the {plural(pol.get('rejected', 0), 'most severe rejected row')}, "
+            f"{plural(pol.get('accepted', 0), 'accepted row')} spread "
             f"over the build). Draw this one with: labelgen inspect {ctx.out} --scene {{scene}} --frame {{frame}} "
             "--camera {camera} --save DIR"
         ),
         "made_for": made_for,
         "totals": {k: ctx.counts[k] for k in ("images", "accepted", "rejected", "errors")},
         "out": str(ctx.out),
+        # what the stale banner compares with verdicts_state.js to say what changed
+        "verdict_sha256": ctx.verdict_sha256 if ctx.verdict_sha256 != "-" else None,
+        "rules": ctx.counts.get("rules") or {},
+        "pattern_counts": ctx.counts.get("patterns") or {},
     }
     text = json.dumps(data, separators=(",", ":"), default=str, allow_nan=False)
     return text.replace("</", "<\\/")
@@ -321,7 +329,7 @@ def _rows_section(ctx: AuditContext) -> list[str]:
 
 def _errors(ctx: AuditContext) -> list[str]:
     c = ctx.counts
-    parts = [f"<h2 id=errors>Errors ({c['errors']} samples, {len(ctx.failed_scenes)} scenes)</h2>"]
+    parts = [f"<h2 id=errors>Errors ({plural(c['errors'], 'sample')}, {plural(len(ctx.failed_scenes), 'scene')})</h2>"]
     if ctx.failed_scenes:
         parts.append("<div class=scroll><table><tr><th class=l>failed scene</th><th class=l>message</th></tr>")
         for f in ctx.failed_scenes:
@@ -570,6 +578,33 @@ _SCRIPT = r"""
   document.addEventListener("keydown", (e) => { if (e.key === "Escape" && (!rowView.hidden || !sceneView.hidden)) location.hash = "#rows"; });
   route();
   // --- stale banner: OUT/audit/verdicts_state.js is rewritten with every manifest ---
+  function countsText(t) { return `${t.accepted} accepted, ${t.rejected} rejected, ${t.errors} errors`; }
+  function changes(was, now) {  // "rule: 3 -> 5" for every id whose count differs
+    const ids = [...new Set([...Object.keys(was || {}), ...Object.keys(now || {})])].sort();
+    return ids.filter((k) => ((was || {})[k] || 0) !== ((now || {})[k] || 0))
+      .map((k) => `${k}: ${(was || {})[k] || 0} \u2192 ${(now || {})[k] || 0}`);
+  }
+  function staleText(st) {
+    const t = st.totals || {}, m = D.totals;
+    const same = ["accepted", "rejected", "errors"].every((k) => t[k] === m[k]);
+    let what;
+    if (!same) {
+      what = `now ${countsText(t)}; this report shows ${countsText(m)}`;
+    } else {
+      const parts = [];
+      if (st.rules) {
+        const r = changes(D.rules, st.rules), p = changes(D.pattern_counts, st.patterns);
+        if (r.length) parts.push(`the rules that fired changed (${r.join(", ")})`);
+        if (p.length) parts.push(`the patterns changed (${p.join(", ")})`);
+      }
+      what = `the same counts (${countsText(m)})` + (parts.length ? ", but " + parts.join("; ") : "");
+    }
+    const h = st.verdict_sha256;
+    const thr = h && D.verdict_sha256 && h !== D.verdict_sha256
+      ? ` The thresholds changed (verdict hash ${D.verdict_sha256.slice(0, 12)} \u2192 ${h.slice(0, 12)}).` : "";
+    return `This report is stale: the build was re-judged after it was made: ${what}.${thr} ` +
+      `Re-run: labelgen audit ${D.out}`;
+  }
   const banner = document.getElementById("stale-banner");
   const st = window.labelgenVerdicts;
   if (D.made_for) {
@@ -578,11 +613,8 @@ _SCRIPT = r"""
       banner.textContent = "Cannot tell whether this report is current: verdicts_state.js (written with the manifest) is missing.";
       banner.hidden = false;
     } else if (st.verdicts_fingerprint !== D.made_for) {
-      const t = st.totals || {};
       banner.dataset.state = "stale";
-      banner.textContent = `This report is stale: the verdicts changed after it was made (now ${t.accepted} accepted, ` +
-        `${t.rejected} rejected, ${t.errors} errors; this report shows ${D.totals.accepted} accepted, ${D.totals.rejected} ` +
-        `rejected). Re-run: labelgen audit ${D.out}`;
+      banner.textContent = staleText(st);
       banner.hidden = false;
     } else {
       banner.dataset.state = "current";

@@ -22,7 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from labelgen.audit.data import AuditContext, Example, Histogram, SensitivityPlot
+from labelgen.audit.data import AuditContext, Example, Histogram, SensitivityPlot, disabled_text
 
 __all__ = [
     "figure",
@@ -141,6 +141,8 @@ def histogram_png(h: Histogram, title: str | None = None) -> bytes:
     outside, not_drawn = _hist(ax, h.values, log=h.log, split=split, marks=[value for _, _, value, _ in h.lines])
     _thr_lines(ax, h)
     notes = [f"{h.missing} missing"] if h.missing else []
+    if h.disabled:
+        notes.append(disabled_text(h.disabled, h.several_datasets))
     if outside:
         notes.append(f"{outside} beyond the axis, in the end bins")
     if not_drawn:
@@ -160,6 +162,7 @@ def sensitivity_png(sp: SensitivityPlot) -> bytes:
     fig = figure(5.0 * n, 3.2)
     for j, (key, panels) in enumerate(sp.subplots):
         ax = fig.add_subplot(1, n, j + 1)
+        notes: list[str] = []  # why a panel has no active-threshold line
         for pan in panels:
             suffix = f" ({pan.dataset})" if sp.several_datasets else ""
             ax.plot(pan.grid, pan.alone, label=f"{sp.rule} alone{suffix}")
@@ -167,7 +170,11 @@ def sensitivity_png(sp: SensitivityPlot) -> bytes:
             if pan.active is not None and math.isfinite(pan.active) and pan.active_alone is not None:
                 ax.axvline(pan.active, color="#d62728", lw=1)
                 ax.plot([pan.active], [pan.active_alone], "o", color="#d62728")
-        ax.set_xlabel(f"{key} ({sp.metric})")
+            elif pan.active is not None and math.isinf(pan.active):
+                notes.append(f"{key} = {pan.active:g}{suffix}: disabled (±inf), never fires")
+            else:
+                notes.append(f"{key}{suffix}: no threshold in the manifest")
+        ax.set_xlabel(f"{key} ({sp.metric})" + "".join(f"\n{t}" for t in notes), fontsize=8 if notes else None)
         ax.set_ylabel("images rejected")
         ax.set_title(sp.rule if not sp.bounds else f"{sp.rule}: {'lower' if j == 0 else 'upper'} bound")
         if ax.get_legend_handles_labels()[0]:

@@ -42,6 +42,7 @@ from labelgen.audit.data import (
     find_thresholds,
     iter_pictures,
     load_rows,
+    plural,
     sensitivity,
 )
 from labelgen.audit.html import ExampleFigures, Figures, render_html
@@ -183,9 +184,9 @@ def _summary_text(ctx: AuditContext, index: Path) -> str:
     n = counts["images"]
     n_failed = len(ctx.failed_scenes)
     lines = [
-        f"{ctx.out}: {n} images: {counts['accepted']} accepted, {counts['rejected']} rejected "
-        f"({_pct(counts['rejected'], n)}), {counts['errors']} errors"
-        + (f", {n_failed} failed scenes" if n_failed else ""),
+        f"{ctx.out}: {plural(n, 'image')}: {counts['accepted']} accepted, {counts['rejected']} rejected "
+        f"({_pct(counts['rejected'], n)}), {plural(counts['errors'], 'error')}"
+        + (f", {plural(n_failed, 'failed scene')}" if n_failed else ""),
     ]
     if counts["patterns"]:
         lines.append(
@@ -196,7 +197,7 @@ def _summary_text(ctx: AuditContext, index: Path) -> str:
         lines.append("rules: " + ", ".join(f"{r} {k}" for r, k in top))
     for x in ctx.not_applicable:
         for text, k in x["reasons"]:
-            lines.append(f"{x['rule']}: {text} ({k} images)")
+            lines.append(f"{x['rule']}: {text} ({plural(k, 'image')})")
     worst = [g for g in ctx.by_rows if g["rejected"]][:5]
     if worst:
         lines.append(
