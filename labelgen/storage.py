@@ -170,6 +170,8 @@ def _remote_error(exc: BaseException, uri: str, doing: str) -> StorageError:
         hint = f"could not reach the store; check that {where} is right and the store is running and reachable"
     elif names & set(_CREDENTIAL_ERRORS):
         hint = "no usable credentials; set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, or AWS_PROFILE"
+    elif isinstance(exc, FileNotFoundError):  # a write into a bucket that does not exist
+        hint = "check the bucket name and AWS_ENDPOINT_URL, or create the bucket"
     elif isinstance(exc, PermissionError):
         hint = "access denied; check the credentials (AWS_ACCESS_KEY_ID / AWS_PROFILE) and the bucket's permissions"
     else:
@@ -232,12 +234,53 @@ def open_input(loc: Location, sequential: bool = False) -> IO[bytes]:
     fs, path = remote_fs(loc)
     try:
         if sequential:
-            return fs.open(path, "rb", block_size=8 << 20, cache_type="readahead")
-        return fs.open(path, "rb", cache_type="none")
+            return _RemoteFile(fs.open(path, "rb", block_size=8 << 20, cache_type="readahead"), loc)
+        return _RemoteFile(fs.open(path, "rb", cache_type="none"), loc)
     except FileNotFoundError:
         raise FileNotFoundError(loc) from None
     except Exception as exc:
         raise _translated(exc, loc, "opening") from None
+
+
+class _RemoteFile:
+    """An open remote file (fsspec's) whose reads and seeks raise a :class:`StorageError` for what
+    the store raises (an endpoint gone mid-read); everything else is the file's own."""
+
+    def __init__(self, fh: Any, uri: str) -> None:
+        self._fh = fh
+        self._uri = uri
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._fh, name)
+
+    def __enter__(self) -> _RemoteFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._fh.close()
+
+    def __iter__(self) -> Iterator[bytes]:
+        return iter(self._fh)
+
+    def _call(self, method: str, *args: Any) -> Any:
+        try:
+            return getattr(self._fh, method)(*args)
+        except FileNotFoundError:
+            raise FileNotFoundError(self._uri) from None
+        except Exception as exc:
+            raise _translated(exc, self._uri, "reading") from None
+
+    def read(self, *args: Any) -> bytes:
+        return self._call("read", *args)
+
+    def readinto(self, *args: Any) -> int:
+        return self._call("readinto", *args)
+
+    def readline(self, *args: Any) -> bytes:
+        return self._call("readline", *args)
+
+    def seek(self, *args: Any) -> int:
+        return self._call("seek", *args)
 
 
 def arrow_filesystem(loc: Location) -> tuple[Any, str]:

@@ -163,6 +163,34 @@ def test_store_exceptions_that_are_not_oserror_become_storage_errors_and_bugs_st
         storage.read_bytes("s3://b/k")
 
 
+class _DyingFile:
+    """A remote file whose endpoint goes away after the open."""
+
+    def read(self, *args: object) -> bytes:
+        import botocore.exceptions
+
+        raise botocore.exceptions.EndpointConnectionError(endpoint_url="http://127.0.0.1:1/b/k")
+
+    seek = read
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_a_read_of_an_open_remote_file_that_fails_is_a_storage_error(monkeypatch):
+    pytest.importorskip("botocore.exceptions")
+    dying = _DyingFile()
+    fs = _FakeFS(KeyError("unused"))
+    fs.open = lambda path, mode, **kw: dying
+    monkeypatch.setattr(storage, "remote_fs", lambda uri: (fs, uri.split("://", 1)[1]))
+    with storage.open_input("s3://b/k") as fh:
+        with pytest.raises(StorageError, match=r"s3://b/k: reading failed \(EndpointConnectionError"):
+            fh.read(10)
+        with pytest.raises(StorageError, match="could not reach the store"):
+            fh.seek(0)
+    assert dying.closed
+
+
 # --- a bucket that does not exist ----------------------------------------------------------------
 
 
