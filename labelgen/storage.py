@@ -125,7 +125,13 @@ def remote_fs(uri: str) -> tuple[Any, str]:
     except ImportError:
         raise _missing(uri) from None
     # No listing cache: other jobs (and the resume checks) change the store behind this process.
-    options = {"use_listings_cache": False} if uri.split("://", 1)[0] in ("s3", "s3a") else {}
+    options: dict[str, Any] = {}
+    if uri.split("://", 1)[0] in ("s3", "s3a"):
+        options["use_listings_cache"] = False
+        # fsspec caches one filesystem per set of arguments: name the endpoint, so that a process whose
+        # AWS_ENDPOINT_URL changes (a test server, a second store) does not reuse a client of the old one.
+        if os.environ.get("AWS_ENDPOINT_URL"):
+            options["endpoint_url"] = os.environ["AWS_ENDPOINT_URL"]
     try:
         fs, path = fsspec.core.url_to_fs(uri, **options)
     except ImportError:

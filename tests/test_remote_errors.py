@@ -239,3 +239,14 @@ def test_inspect_and_calibrate_of_a_uri_say_they_read_a_local_folder(command):
     assert "does not exist" not in result.output
     # a local folder that does not exist is still click's usage error
     assert CliRunner().invoke(cli, [command, "/no/such/build"]).exit_code == 2
+
+
+def test_a_changed_endpoint_gets_a_filesystem_of_its_own(monkeypatch):
+    # fsspec caches filesystems by their arguments: without the endpoint among them a process would
+    # keep talking to the store it first used (seen when one test module's server replaced another's).
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:1")
+    a, _ = storage.remote_fs("s3://bucket/x")
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:2")
+    b, _ = storage.remote_fs("s3://bucket/x")
+    assert a is not b
+    assert storage.remote_fs("s3://bucket/y")[0] is b
