@@ -686,6 +686,9 @@ class LabelSet:
     def __len__(self) -> int:
         return int(sum(s.rows for s in self._shards))
 
+    def __repr__(self) -> str:
+        return f"LabelSet({str(self.out)!r}: {len(self.scenes)} scene(s), {len(self)} rows)"
+
     # -- selection --------------------------------------------------------------------------
     def rows(
         self,
@@ -721,9 +724,11 @@ class LabelSet:
         expr = None
         if isinstance(where, str):
             try:
-                node = _and(node, rowfilter.parse(where, self._where_columns()))
+                parsed = rowfilter.parse(where, self._where_columns())
             except rowfilter.WhereError as exc:
                 raise ReaderError(str(exc)) from None
+            _check_verdict_values(parsed, where)
+            node = _and(node, parsed)
         elif isinstance(where, pc.Expression):
             expr = where
             self._check_expression(expr)
@@ -1188,6 +1193,24 @@ def _file_size(path: Path | str) -> int | None:
 def _parquet_file(path: Path | str) -> pq.ParquetFile:
     """A Parquet file, local or an object (ranged reads of the footer and the column chunks asked for)."""
     return pq.ParquetFile(path if isinstance(path, Path) else storage.open_input(path))
+
+
+def _check_verdict_values(node: rowfilter.Node, where: str) -> None:
+    """Refuse ``'x' in patterns`` / ``'x' in reasons`` for an ``x`` no build can hold (a typo would
+    otherwise select no row without a word)."""
+    from labelgen.filters.rules import PATTERNS, RULES
+
+    known = {"patterns": PATTERNS, "reasons": RULES}
+    if isinstance(node, (rowfilter.And, rowfilter.Or)):
+        for part in node.parts:
+            _check_verdict_values(part, where)
+    elif isinstance(node, rowfilter.Not):
+        _check_verdict_values(node.part, where)
+    elif isinstance(node, rowfilter.Contains) and node.column in known and node.value not in known[node.column]:
+        raise ReaderError(
+            f"rows(where={where!r}): {node.value!r} is never in {node.column}; "
+            f"{node.column} holds {', '.join(known[node.column])}"
+        )
 
 
 def _labelgen_meta(pf: pq.ParquetFile, path: Path | str) -> dict[str, Any]:

@@ -612,6 +612,15 @@ def test_float_equality_and_unknown_names_are_errors_naming_the_fix(sim_build):
         list(labels.rows(frame_index="x"))
     with pytest.raises(ReaderError, match="where= takes a string"):
         list(labels.rows(where=0.1))
+    assert repr(labels) == f"LabelSet({str(sim_build)!r}: {len(labels.scenes)} scene(s), {len(labels)} rows)"
+    # A pattern or rule no build can hold is a typo, not an empty selection.
+    with pytest.raises(ReaderError, match=r"'sky' is never in patterns; patterns holds a, b, c, d, e, collapse"):
+        list(labels.rows(where="abs_rel < 0.1 or not ('sky' in patterns)"))
+    with pytest.raises(ReaderError, match=r"'bogus' is never in reasons; reasons holds low_overlap, high_abs_rel"):
+        list(labels.rows(where="'bogus' in reasons"))
+    assert list(labels.rows(where="'high_abs_rel' in reasons")) == [
+        r for r in labels.rows() if "high_abs_rel" in r["reasons"]
+    ]
 
 
 def test_scene_columns_read_some_columns_uncached_and_frame_poses_of_rows_follow_the_rule(sim_build):
