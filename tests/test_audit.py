@@ -232,7 +232,8 @@ def test_errors_section_lists_every_failed_sample_and_scene(build, tmp_path):
     assert result.counts["errors"] == 1
     assert "samples/CAM_X/broken.jpg: image is empty or corrupt" in text
     assert "scene-9999: sample table broken" in text
-    assert "1 failed scenes" in result.summary
+    assert ", 1 error, 1 failed scene" in result.summary and "1 failed scenes" not in result.summary
+    assert "Errors (1 sample, 1 scene)</h2>" in text
     assert json.loads((out / "audit" / "errors.json").read_text())["rows"][0]["error"] == errors[1]
 
 

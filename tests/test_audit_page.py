@@ -313,3 +313,10 @@ def test_the_stale_banner_says_what_changed_when_the_counts_did_not(browser, bui
     assert text.endswith(f"Re-run: labelgen audit {absolute}")
     assert f"Build {absolute} " in browser.find_element(By.TAG_NAME, "main").text
     assert browser.title == "labelgen audit: d/labels"
+    # a state file of an older labelgen (fingerprint and totals only): the same counts, nothing more to tell
+    state = {"verdicts_fingerprint": "0" * 64, "totals": after["totals"]}
+    (out / "audit" / "verdicts_state.js").write_text(f"window.labelgenVerdicts = {json.dumps(state)};\n")
+    _open(browser, page)
+    text = browser.find_element(By.ID, "stale-banner").text
+    assert "the same counts" in text and "but the verdict files were rewritten" in text, text
+    assert "rules that fired" not in text and "thresholds changed" not in text

@@ -600,8 +600,10 @@ _SCRIPT = r"""
       what = `the same counts (${countsText(m)})` + (parts.length ? ", but " + parts.join("; ") : "");
     }
     const h = st.verdict_sha256;
-    const thr = h && D.verdict_sha256 && h !== D.verdict_sha256
+    const newThr = h && D.verdict_sha256 && h !== D.verdict_sha256;
+    const thr = newThr
       ? ` The thresholds changed (verdict hash ${D.verdict_sha256.slice(0, 12)} \u2192 ${h.slice(0, 12)}).` : "";
+    if (same && !newThr && what.indexOf(", but ") < 0) what += ", but the verdict files were rewritten";
     return `This report is stale: the build was re-judged after it was made: ${what}.${thr} ` +
       `Re-run: labelgen audit ${D.out}`;
   }
