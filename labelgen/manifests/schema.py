@@ -73,7 +73,13 @@ _POSE = pa.list_(pa.float64(), 16)
 LABEL_COLUMNS: tuple[Column, ...] = (
     # identity (scene, frame_index, camera is the key shared with the verdict tables)
     Column("dataset", pa.string(), "identity", doc="adapter name", required=True),
-    Column("split", pa.string(), "identity", doc="the adapter's split", required=True),
+    Column(
+        "split",
+        pa.string(),
+        "identity",
+        doc="the split built (nuScenes with the default split all: the table folder, e.g. v1.0-mini)",
+        required=True,
+    ),
     Column("scene", pa.string(), "key", doc="scene id (unique within the build)", required=True),
     Column("frame_index", pa.int32(), "key", doc="index of the kept frame in the scene, from 0", required=True),
     Column("timestamp_us", pa.int64(), "identity", "us", "the camera's timestamp", required=True),
@@ -134,7 +140,13 @@ VERDICT_COLUMNS: tuple[Column, ...] = (
     Column("camera", pa.string(), "key", required=True),
     Column("accepted", pa.bool_(), "verdict", doc="the label passed every rule (false for error rows)", required=True),
     Column("reasons", pa.list_(pa.string()), "verdict", doc="rule ids that fired", required=True),
-    Column("patterns", pa.list_(pa.string()), "verdict", doc="attributed failure patterns a..e", required=True),
+    Column(
+        "patterns",
+        pa.list_(pa.string()),
+        "verdict",
+        doc="attributed failure patterns (a)-(e) and collapse",
+        required=True,
+    ),
 )
 
 LABEL_FIELDS: tuple[str, ...] = tuple(c.name for c in LABEL_COLUMNS)
