@@ -3,12 +3,12 @@ records alone, against a local S3-compatible server (moto's server mode over HTT
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 from buildkit import nuscenes_build_args
 from click.testing import CliRunner
+from s3kit import moto_bucket
 
 pytest.importorskip("moto.server", reason="moto[server] is not installed (pip install 'labelgen[test]')")
 pytest.importorskip("s3fs", reason="s3fs is not installed (pip install 'labelgen[remote]')")
@@ -22,32 +22,8 @@ BUCKET = "labelgen-ls"
 @pytest.fixture(scope="module")
 def s3():
     """A moto S3 server on 127.0.0.1 (HTTP), the AWS_* variables pointing at it, and a bucket."""
-    import logging
-
-    from moto.server import ThreadedMotoServer
-
-    logging.getLogger("werkzeug").setLevel(logging.WARNING)
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
-    server.start()
-    host, port = server.get_host_and_port()
-    env = {
-        "AWS_ENDPOINT_URL": f"http://{host}:{port}",
-        "AWS_ACCESS_KEY_ID": "testing",
-        "AWS_SECRET_ACCESS_KEY": "testing",
-        "AWS_DEFAULT_REGION": "us-east-1",
-        "AWS_EC2_METADATA_DISABLED": "true",
-    }
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    client = boto3.client("s3")
-    client.create_bucket(Bucket=BUCKET)
-    yield client
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-    server.stop()
+    with moto_bucket(BUCKET) as client:
+        yield client
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 from buildkit import nuscenes_build_args as _args
 from click.testing import CliRunner
+from s3kit import CREDENTIALS as MOTO_CREDENTIALS
+from s3kit import moto_server
 
 pytest.importorskip("moto.server", reason="moto[server] is not installed (pip install 'labelgen[test]')")
 s3fs = pytest.importorskip("s3fs", reason="s3fs is not installed (pip install 'labelgen[remote]')")
@@ -23,10 +25,7 @@ from labelgen.reader import LabelSet, ReaderError  # noqa: E402
 
 BUCKET = "labelgen-errors"
 CREDENTIALS = {
-    "AWS_ACCESS_KEY_ID": "testing",
-    "AWS_SECRET_ACCESS_KEY": "testing",
-    "AWS_DEFAULT_REGION": "us-east-1",
-    "AWS_EC2_METADATA_DISABLED": "true",
+    **MOTO_CREDENTIALS,
     "AWS_MAX_ATTEMPTS": "1",  # botocore: no retries, so that an endpoint that is down fails at once
 }
 
@@ -52,16 +51,8 @@ def endpoint_down(monkeypatch):
 
 @pytest.fixture(scope="module")
 def moto_endpoint():
-    import logging
-
-    from moto.server import ThreadedMotoServer
-
-    logging.getLogger("werkzeug").setLevel(logging.WARNING)
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
-    server.start()
-    host, port = server.get_host_and_port()
-    yield f"http://{host}:{port}"
-    server.stop()
+    with moto_server() as endpoint:
+        yield endpoint
 
 
 @pytest.fixture
