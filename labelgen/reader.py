@@ -798,7 +798,7 @@ class LabelSet:
         schema = pa.schema([pa.field(n, t) for n, t in self._where_columns().items()])
         try:
             result = schema.empty_table().filter(expr)
-        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as exc:
+        except rowfilter.ARROW_FILTER_ERRORS as exc:
             msg = _one_line(exc)
             if "No match for FieldRef" in msg:
                 name = msg.split("FieldRef.Name(", 1)[-1].split(")", 1)[0]
@@ -847,8 +847,8 @@ class LabelSet:
             filesystem, where = storage.arrow_filesystem(shard.path)
             fragment = ds.ParquetFileFormat().make_fragment(where, filesystem=filesystem)
             pieces = fragment.split_by_row_group(expr, schema=fragment.physical_schema)
-        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError):
-            return None
+        except rowfilter.ARROW_FILTER_ERRORS:
+            return None  # Arrow cannot prune by this expression here: read every group, filter rows after
         return {g.id for piece in pieces for g in piece.row_groups}
 
     def _shard_rows(self, sid: int, node: rowfilter.Node | None, expr: pc.Expression | None) -> Iterator[Row]:
@@ -907,7 +907,7 @@ class LabelSet:
         indexed = table.append_column("__labelgen_row", pa.array(np.arange(table.num_rows)))
         try:
             hits = indexed.filter(expr).column("__labelgen_row").to_numpy()
-        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as exc:
+        except rowfilter.ARROW_FILTER_ERRORS as exc:
             raise ReaderError(f"rows(where={expr}): {_one_line(exc)}") from None
         keep[hits] = True
         return keep

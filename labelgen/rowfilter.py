@@ -69,6 +69,11 @@ _FLIP = {"==": "==", "!=": "!=", "<": ">", "<=": ">=", ">": "<", ">=": "<="}
 _PC = {"==": pc.equal, "!=": pc.not_equal, "<": pc.less, "<=": pc.less_equal, ">": pc.greater, ">=": pc.greater_equal}
 
 
+# What Arrow raises when a filter does not apply to a table's columns (a type it cannot compare, a
+# kernel it lacks, a name it cannot find): turned into a WhereError/ReaderError naming the filter.
+ARROW_FILTER_ERRORS: tuple[type[Exception], ...] = (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError)
+
+
 class WhereError(LabelgenError, ValueError):
     """A filter that does not parse, names no column, or compares a column with a value of another kind."""
 
@@ -566,7 +571,7 @@ def mask(node: Node | None, table: pa.Table, types: Mapping[str, pa.DataType] | 
         return np.ones(table.num_rows, dtype=bool)
     try:
         result = _eval(node, table, types or {})
-    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as exc:
+    except ARROW_FILTER_ERRORS as exc:
         raise WhereError(f"filter {node!r} does not apply to the columns' types ({exc})") from None
     if isinstance(result, pa.Scalar):  # a filter over columns all absent from the table
         return np.full(table.num_rows, bool(result.as_py()), dtype=bool)
