@@ -1,5 +1,6 @@
-"""Small helpers the build-level tests share: the `labelgen build` command line for a synthetic
-(nuScenes-layout) world, the bytes of a build folder's tables, and a same-size byte flip."""
+"""Small helpers the build-level tests share: a tiny synthetic (nuScenes-layout) world, the
+`labelgen build` command line for it and a build of it, the bytes of a build folder's tables, and
+a same-size byte flip."""
 
 from __future__ import annotations
 
@@ -12,6 +13,27 @@ def nuscenes_build_args(root: Path, out: Path, *extra: str, model: str = "sim") 
     """``labelgen build`` arguments for a nuScenes-layout world at ``root`` into ``out`` (quiet)."""
     base = ["build", "--dataset", "nuscenes", "--root", str(root), "--dataset-version", "v1.0-mini", "--model", model]
     return [*base, "--out", str(out), "--quiet", *extra]
+
+
+def tiny_world(factory, name: str, scenes: int, seed: int, samples: int = 1, inject: bool = False) -> Path:
+    """A 160x96 synthetic world in a new folder of pytest's ``tmp_path_factory``."""
+    from labelgen.synthetic import generate_world
+
+    root = factory.mktemp(name)
+    return Path(
+        generate_world(root, scenes=scenes, samples=samples, seed=seed, width=160, height=96, inject=inject).root
+    )
+
+
+def cli_build(root: Path, out: Path, *extra: str) -> Path:
+    """``labelgen build`` of the world at ``root`` into ``out`` in this process; asserts it succeeded."""
+    from click.testing import CliRunner
+
+    from labelgen.cli import cli
+
+    result = CliRunner().invoke(cli, nuscenes_build_args(root, out, *extra))
+    assert result.exit_code == 0, result.output
+    return out
 
 
 def folder_files(out: Path) -> dict[str, bytes]:

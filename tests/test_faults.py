@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from buildkit import cli_build, tiny_world
 from buildkit import folder_files as _files
 from buildkit import nuscenes_build_args as _args
 from click.testing import CliRunner
@@ -22,18 +23,12 @@ TESTS = Path(__file__).resolve().parent
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
-    from labelgen.synthetic import generate_world
-
-    root = tmp_path_factory.mktemp("faultworld")
-    return Path(generate_world(root, scenes=3, samples=1, seed=5, width=160, height=96, inject=False).root)
+    return tiny_world(tmp_path_factory, "faultworld", scenes=3, seed=5)
 
 
 @pytest.fixture(scope="module")
 def reference(world, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("ref") / "labels"
-    result = CliRunner().invoke(cli, _args(world, out))
-    assert result.exit_code == 0, result.output
-    return out
+    return cli_build(world, tmp_path_factory.mktemp("ref") / "labels")
 
 
 def _subprocess_build(args: list[str], env_extra: dict[str, str]) -> subprocess.CompletedProcess:

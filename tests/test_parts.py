@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from buildkit import cli_build, tiny_world
 from buildkit import folder_files as _files
 from buildkit import nuscenes_build_args as _args
 from click.testing import CliRunner
@@ -22,18 +23,12 @@ TESTS = Path(__file__).resolve().parent
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
-    from labelgen.synthetic import generate_world
-
-    root = tmp_path_factory.mktemp("partsworld")
-    return Path(generate_world(root, scenes=4, samples=1, seed=9, width=160, height=96, inject=False).root)
+    return tiny_world(tmp_path_factory, "partsworld", scenes=4, seed=9)
 
 
 @pytest.fixture(scope="module")
 def single(world, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("single") / "labels"
-    result = CliRunner().invoke(cli, _args(world, out))
-    assert result.exit_code == 0, result.output
-    return out
+    return cli_build(world, tmp_path_factory.mktemp("single") / "labels")
 
 
 def _spawn(args: list[str]) -> subprocess.Popen:

@@ -12,7 +12,7 @@ import threading
 from pathlib import Path
 
 import pytest
-from buildkit import folder_files
+from buildkit import cli_build, folder_files, tiny_world
 from buildkit import nuscenes_build_args as _args
 from click.testing import CliRunner
 from s3kit import moto_bucket
@@ -37,19 +37,13 @@ def s3():
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
-    from labelgen.synthetic import generate_world
-
-    root = tmp_path_factory.mktemp("s3world")
-    return Path(generate_world(root, scenes=3, samples=1, seed=5, width=160, height=96, inject=False).root)
+    return tiny_world(tmp_path_factory, "s3world", scenes=3, seed=5)
 
 
 @pytest.fixture(scope="module")
 def reference(world, tmp_path_factory) -> Path:
     """The same build into a local folder."""
-    out = tmp_path_factory.mktemp("ref") / "labels"
-    result = CliRunner().invoke(cli, _args(world, out))
-    assert result.exit_code == 0, result.output
-    return out
+    return cli_build(world, tmp_path_factory.mktemp("ref") / "labels")
 
 
 def _keys(client, prefix: str) -> dict[str, bytes]:

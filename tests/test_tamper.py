@@ -25,7 +25,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from buildkit import flip_in_column, nuscenes_build_args
+from buildkit import cli_build, flip_in_column, nuscenes_build_args, tiny_world
 from click.testing import CliRunner
 
 from labelgen.cli import cli
@@ -35,17 +35,12 @@ from labelgen.torch import Clips
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
-    from labelgen.synthetic import generate_world
-
-    root = tmp_path_factory.mktemp("tamper")
-    return Path(generate_world(root, scenes=2, samples=2, seed=2, width=160, height=96, inject=True).root)
+    return tiny_world(tmp_path_factory, "tamper", scenes=2, seed=2, samples=2, inject=True)
 
 
 @pytest.fixture(scope="module")
 def built(world, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("built") / "labels"
-    result = CliRunner().invoke(cli, nuscenes_build_args(world, out))
-    assert result.exit_code == 0, result.output
+    out = cli_build(world, tmp_path_factory.mktemp("built") / "labels")
     assert LabelSet(out, verify=True).scenes  # the untouched build passes every check
     return out
 

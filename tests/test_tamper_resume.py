@@ -8,7 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from buildkit import flip_in_column
+from buildkit import cli_build, flip_in_column, tiny_world
 from buildkit import nuscenes_build_args as _args
 from click.testing import CliRunner
 
@@ -18,17 +18,12 @@ from labelgen.manifests.shards import file_sha256
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
-    from labelgen.synthetic import generate_world
-
-    root = tmp_path_factory.mktemp("tamperworld")
-    return Path(generate_world(root, scenes=2, samples=1, seed=4, width=160, height=96, inject=False).root)
+    return tiny_world(tmp_path_factory, "tamperworld", scenes=2, seed=4)
 
 
 @pytest.fixture(scope="module")
 def built(world, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("built") / "labels"
-    assert CliRunner().invoke(cli, _args(world, out)).exit_code == 0
-    return out
+    return cli_build(world, tmp_path_factory.mktemp("built") / "labels")
 
 
 @pytest.mark.parametrize("column", ["K", "abs_rel", "depth", "patterns_footer"])
