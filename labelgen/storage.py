@@ -62,6 +62,7 @@ __all__ = [
     "remote_fs",
     "cache_dir",
     "mirror",
+    "file_sha256",
     "Location",
 ]
 
@@ -246,6 +247,16 @@ def open_input(loc: Location, sequential: bool = False) -> IO[bytes]:
         raise FileNotFoundError(loc) from None
     except Exception as exc:
         raise _translated(exc, loc, "opening") from None
+
+
+def file_sha256(path: Location | str, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file's bytes (a local file or an object), streamed in 1 MiB chunks: the one
+    hasher of shards, model weights and dataset index files."""
+    h = hashlib.sha256()
+    with open_input(location(path), sequential=True) as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
 
 
 class _RemoteFile:

@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 from labelgen.errors import DatasetError
+from labelgen.storage import file_sha256
 from labelgen.types import Frame, Scene
 
 __all__ = [
@@ -536,15 +537,6 @@ class IdentityDigest:
         except OSError:  # a read-only home is not an error: the digests are recomputed next time
             pass
         self._cache_dirty = False
-
-
-def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    """sha256 of a file's bytes, read in 1 MiB chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def cache_dir() -> Path:

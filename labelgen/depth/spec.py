@@ -25,7 +25,6 @@ depth (N, 1, H, W) or (N, H, W), optional output 1 a mask or its probability.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import mmap
 import sys
@@ -39,6 +38,7 @@ else:  # pragma: no cover - Python 3.10 only
     import tomli as tomllib
 
 from labelgen.errors import LabelgenError
+from labelgen.storage import file_sha256
 
 __all__ = [
     "SPEC_KEYS",
@@ -256,13 +256,7 @@ def resolve_spec(weights: str | Path, spec: ModelSpec | dict | str | Path | None
     return load_spec(found) if found is not None else ModelSpec()
 
 
-def sha256_file(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
-    """Hex sha256 of a file, read in chunks (weights can be GBs)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(chunk_bytes):
-            h.update(chunk)
-    return h.hexdigest()
+sha256_file = file_sha256  # weights can be GBs: streamed in chunks
 
 
 # --- ONNX external data, read without the onnx package ---------------------------------------------

@@ -109,13 +109,7 @@ def verdict_path(out: Path | str, scene: str) -> Path | str:
     return storage.join(storage.location(out), "verdicts", f"{shard_name(scene)}.parquet")
 
 
-def file_sha256(path: Path | str, chunk: int = 1 << 20) -> str:
-    """sha256 of a file's bytes (a local file or an object, streamed)."""
-    h = hashlib.sha256()
-    with storage.open_input(storage.location(path), sequential=True) as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
+file_sha256 = storage.file_sha256  # re-exported: the build, verify and the reader hash through it
 
 
 def temp_name(path: Path | str) -> Path:
