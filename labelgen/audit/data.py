@@ -554,27 +554,18 @@ def _sensitivities(
                     other = thr.get(keys[1 - key_i], np.inf if sk == "range_lo" else -np.inf)
                 alone, total = sensitivity(values, sk, grid, other, others)
                 a_now = None
-                if active is not None and math.isfinite(active):
+                if active is not None and not math.isnan(active):
+                    # a +-inf bound is off: what the rule alone rejects then (a range's other bound may still fire)
                     a_now = int(sensitivity(values, sk, np.array([active]), other, others)[0][0])
+                    off = math.isinf(active)
                     rows.append(
                         {
                             "rule": r.id,
                             "dataset": ds,
-                            "threshold": f"{key} = {active:g}",
+                            "threshold": f"{key} = {active:g}" + (": disabled (±inf)" if off else ""),
                             "rejects": a_now,
-                            "detail": _quantile_detail(values, sk, other),
-                        }
-                    )
-                elif active is not None and math.isinf(active):
-                    # what the rule alone rejects with this bound off (a range's other bound may still fire)
-                    a_now = int(sensitivity(values, sk, np.array([active]), other, others)[0][0])
-                    rows.append(
-                        {
-                            "rule": r.id,
-                            "dataset": ds,
-                            "threshold": f"{key} = {active:g}: disabled (±inf)",
-                            "rejects": a_now,
-                            "detail": "off: this bound never fires; " + _quantile_detail(values, sk, other),
+                            "detail": ("off: this bound never fires; " if off else "")
+                            + _quantile_detail(values, sk, other),
                         }
                     )
                 else:
