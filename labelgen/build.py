@@ -37,6 +37,7 @@ from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporarie
 from labelgen.manifests.store import file_matches, iter_records, read_record, write_failure, write_record
 from labelgen.rejudge import rejudge_scene, rules_identity
 from labelgen.scene_task import BuildRequest, SceneJob, SceneResult, verdict_meta
+from labelgen.text import plural
 from labelgen.types import Scene
 from labelgen.upgrade import metrics_outdated, upgrade_scene_metrics
 
@@ -71,18 +72,18 @@ class BuildSummary:
         upgraded = sum(r.status == "upgraded" for r in self.results)
         retried = sum(r.attempts > 1 for r in self.results)
         parts = [
-            f"{t['scenes']} scenes, {t['images']} images: {t['accepted']} accepted, {t['rejected']} rejected, "
-            f"{t['errors']} errors",
+            f"{plural(t['scenes'], 'scene')}, {plural(t['images'], 'image')}: {t['accepted']} accepted, "
+            f"{t['rejected']} rejected, {plural(t['errors'], 'error')}",
             f"{built} built, {skipped} resumed"
             + (f", {rejudged} re-judged" if rejudged else "")
             + (f", {upgraded} metrics upgraded" if upgraded else ""),
         ]
         if retried:
-            parts.append(f"{retried} retried")
+            parts.append(f"{plural(retried, 'scene')} retried")
         if self.skipped_frames:
-            parts.append(f"{self.skipped_frames} frames skipped by subsampling")
+            parts.append(f"{plural(self.skipped_frames, 'frame')} skipped by subsampling")
         if self.failed_scenes:
-            parts.append(f"{len(self.failed_scenes)} scenes FAILED")
+            parts.append(f"{plural(len(self.failed_scenes), 'scene')} FAILED")
         return "; ".join(parts) + f" ({self.elapsed_s:.1f} s)"
 
 
@@ -337,7 +338,7 @@ def _run_planned(
         )
     if plan.rejudge:
         how = "model not run" if not plan.label else "model run only for the scenes to label"
-        notes.append(f"thresholds changed: re-judged {len(plan.rejudge)} scenes from stored metrics, {how}")
+        notes.append(f"thresholds changed: re-judged {plural(len(plan.rejudge), 'scene')} from stored metrics, {how}")
     for scene, rec in plan.upgrade:
         thresholds = thresholds_for(req.config.filter, scene.dataset)
         upgrade_scene_metrics(out, rec, thresholds)
@@ -346,7 +347,7 @@ def _run_planned(
         )
     if plan.upgrade:
         notes.append(
-            f"metrics of {len(plan.upgrade)} scenes were older than this labelgen's: recomputed from the stored "
+            f"metrics of {plural(len(plan.upgrade), 'scene')} were older than this labelgen's: recomputed from the stored "
             "labels and re-judged, model not run"
         )
 

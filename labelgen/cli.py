@@ -20,6 +20,7 @@ from labelgen import __version__
 from labelgen.cli_errors import LabelgenGroup
 from labelgen.manifests.codec import CODECS
 from labelgen.storage import is_uri, join, location
+from labelgen.text import plural
 
 EPILOG_BUILD = """\b
 Examples:
@@ -337,8 +338,9 @@ def manifest(out) -> None:
     path = write_manifest(location(out), m)
     t = m["totals"]
     click.echo(
-        f"labelgen: {t['scenes']} scenes, {t['images']} images: {t['accepted']} accepted, {t['rejected']} rejected, "
-        f"{t['errors']} errors, {t['failed_scenes']} failed scenes; manifest: {path}"
+        f"labelgen: {plural(t['scenes'], 'scene')}, {plural(t['images'], 'image')}: {t['accepted']} accepted, "
+        f"{t['rejected']} rejected, {plural(t['errors'], 'error')}, {plural(t['failed_scenes'], 'failed scene')}; "
+        f"manifest: {path}"
     )
     if t["failed_scenes"] or t["errors"]:
         sys.exit(1)
@@ -437,11 +439,15 @@ def demo(out, n_scenes, samples, seed, workers, no_inject, overwrite, quiet) -> 
     if reuse:
         world = out / "world"
         if not quiet:
-            click.echo(f"world: {world} (reused: same parameters; {n_scenes} scenes x {samples} samples)")
+            click.echo(
+                f"world: {world} (reused: same parameters; {plural(n_scenes, 'scene')} x {plural(samples, 'sample')})"
+            )
     else:
         world = Path(generate_world(out, **world_args, progress=not quiet).root)
         if not quiet:
-            click.echo(f"world: {world} ({n_scenes} scenes x {samples} samples, {time.perf_counter() - t0:.1f} s)")
+            click.echo(
+                f"world: {world} ({plural(n_scenes, 'scene')} x {plural(samples, 'sample')}, {time.perf_counter() - t0:.1f} s)"
+            )
     req = BuildRequest(
         dataset="nuscenes",
         root=str(world),

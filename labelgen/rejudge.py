@@ -25,6 +25,7 @@ from labelgen.manifests.schema import KEY, METRIC_NAMES
 from labelgen.manifests.shards import atomic_write_bytes, clean_stale_temporaries
 from labelgen.manifests.store import file_matches, iter_records, write_record, write_scene_verdicts
 from labelgen.scene_task import judge_columns, verdict_meta
+from labelgen.text import plural
 
 __all__ = ["rejudge_scene", "refilter_build", "scene_columns", "rules_identity"]
 
@@ -101,7 +102,7 @@ def refilter_build(out: Path | str, cfg: Config, show_progress: bool = False) ->
     t = manifest["totals"]
     line = (
         f"re-judged {rejudged} of {len(records)} scenes from stored metrics, model not run: {t['accepted']} accepted, "
-        f"{t['rejected']} rejected, {t['errors']} errors ({changed} scenes changed); manifest: {path}"
+        f"{t['rejected']} rejected, {plural(t['errors'], 'error')} ({plural(changed, 'scene')} changed); manifest: {path}"
     )
     note = stale_audit_note(out, manifest)
     if note:

@@ -54,6 +54,7 @@ from labelgen.manifests.shards import (
 from labelgen.manifests.store import file_matches, iter_records, write_record, write_scene_verdicts
 from labelgen.rejudge import rules_identity
 from labelgen.scene_task import judge_columns, verdict_meta
+from labelgen.text import plural
 
 __all__ = [
     "upgrade_build",
@@ -179,7 +180,7 @@ def _upgrade_schema(out: Path, version: Any) -> str:
     ]
     write_manifest(out, build_manifest(out))
     return (
-        f"upgraded {len(scenes)} scenes from schema version 1 to {SCHEMA_VERSION} (blobs copied, verdicts kept, "
+        f"upgraded {plural(len(scenes), 'scene')} from schema version 1 to {SCHEMA_VERSION} (blobs copied, verdicts kept, "
         "no model run); a later `labelgen build` into this folder relabels its scenes (version 1 had no label hash)"
     )
 
@@ -266,7 +267,7 @@ def transcode_build(out: Path, depth_codec: str) -> str:
     if not done:
         return f"{out}: every scene's depth is already in {target} ({already} scenes); nothing to transcode"
     return (
-        f"transcoded the depth of {done} scenes from {', '.join(sorted(sources))} to {target} "
+        f"transcoded the depth of {plural(done, 'scene')} from {', '.join(sorted(sources))} to {target} "
         f"({already} already in {target}; no model run, label and verdict hashes unchanged)"
     )
 
@@ -375,7 +376,7 @@ def upgrade_metrics(out: Path) -> str:
         upgrade_scene_metrics(out, rec)
     write_manifest(out, build_manifest(out))
     return (
-        f"recomputed the metrics of {len(todo)} scenes from their stored labels (metrics version "
+        f"recomputed the metrics of {plural(len(todo), 'scene')} from their stored labels (metrics version "
         f"{', '.join(map(str, versions))} -> {METRICS_VERSION}; no model run, labels unchanged, mask_source "
         "'unknown') and re-judged them with their thresholds plus the new rules' defaults; "
         "`labelgen build --out OUT --refilter` applies the current default thresholds"

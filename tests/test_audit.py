@@ -314,7 +314,7 @@ def test_a_disabled_threshold_is_shown_as_disabled_in_the_table_and_on_its_plots
 
 
 def test_counts_of_one_are_singular(build, report):
-    from labelgen.audit.data import plural
+    from labelgen.text import plural
 
     assert (plural(1, "rejected image"), plural(0, "scene"), plural(2, "error")) == (
         "1 rejected image",

@@ -245,6 +245,12 @@ def test_demo_shows_world_generation_and_labelling_progress_on_stderr(demo):
     assert "world: " in result.stdout and "image/s" not in result.stdout  # bars never go to stdout
 
 
+def test_summaries_of_one_scene_say_scene_not_scenes(demo):
+    out = demo[1].output
+    assert "(1 scene x 1 sample," in out and "labelgen: 1 scene, 6 images:" in out
+    assert not re.search(r"\b1 (scenes|samples|images|errors)\b", out), out
+
+
 def test_refilter_shows_a_progress_bar_that_quiet_silences(demo, tmp_path):
     labels = _copy(demo[0] / "labels", tmp_path / "labels")
     cfg = tmp_path / "tight.toml"

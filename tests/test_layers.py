@@ -29,7 +29,7 @@ DESIGN = REPO / "docs" / "design.md"
 
 # level -> modules (names relative to ``labelgen``; "" is the package itself, ``x.*`` a pattern)
 LAYERS: dict[int, list[str]] = {
-    0: ["", "errors", "types", "faults"],
+    0: ["", "errors", "types", "faults", "text"],
     1: [
         "_kernels",
         "geometry",

@@ -452,11 +452,6 @@ def _threshold_lines(keys: tuple[str, ...], thr_by_ds: dict[str, dict[str, float
     ]
 
 
-def plural(n: int, word: str) -> str:
-    """``1 rejected image``, ``2 rejected images`` (``word`` singular; a plain ``s`` makes the plural)."""
-    return f"{n} {word}" + ("" if n == 1 else "s")
-
-
 def _disabled(keys: tuple[str, ...], thr_by_ds: dict[str, dict[str, float]]) -> list[tuple[str, str, float]]:
     """The thresholds among ``keys`` set to +-inf (disabled), as (key, dataset, value)."""
     return [

@@ -21,8 +21,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from labelgen.audit.data import METRICS, PATTERN_NAMES, AuditContext, not_applicable_rows, plural
+from labelgen.audit.data import METRICS, PATTERN_NAMES, AuditContext, not_applicable_rows
 from labelgen.filters.rules import RULE_PATTERNS, RULES_TABLE
+from labelgen.text import plural
 
 __all__ = ["Figures", "ExampleFigures", "render_html", "picture_captions"]
 

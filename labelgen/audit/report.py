@@ -42,10 +42,10 @@ from labelgen.audit.data import (
     find_thresholds,
     iter_pictures,
     load_rows,
-    plural,
     sensitivity,
 )
 from labelgen.audit.html import ExampleFigures, Figures, render_html
+from labelgen.text import plural
 
 __all__ = ["run_audit", "AuditResult", "find_thresholds", "sensitivity", "load_rows", "PATTERN_NAMES"]
 

@@ -33,6 +33,7 @@ import pyarrow as pa
 
 from labelgen import storage
 from labelgen.manifests.schema import KEY, LABEL_COLUMNS, VERDICT_COLUMNS, Column
+from labelgen.text import plural
 
 __all__ = ["render_card", "write_card", "is_labelgen_card", "hf_split", "CARD_NAME", "CARD_MARKER"]
 
@@ -86,10 +87,6 @@ def _type_name(tp: pa.DataType) -> str:
 
 def _cell(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
-
-
-def _plural(n: int, word: str) -> str:
-    return f"{n} {word}" + ("" if n == 1 else "s")
 
 
 def _patterns_doc() -> str:
@@ -214,7 +211,7 @@ def render_card(manifest: Mapping[str, Any], codecs: Mapping[str, str] | None = 
         "",
         f"Dense metric depth labels for the camera images of **{source}**"
         + (f" ({version}" + (f", split `{split}`" if split and split != version else "") + ")" if version else "")
-        + f": {_plural(scenes, 'scene')}, {_plural(images, 'image')}. Each image has the aligned dense depth of a monocular depth model",
+        + f": {plural(scenes, 'scene')}, {plural(images, 'image')}. Each image has the aligned dense depth of a monocular depth model",
         "(scale and shift fitted to the projected LiDAR), the projected LiDAR itself, the camera geometry, the",
         "alignment and quality metrics, and a filter verdict. Written by",
         f"[labelgen](https://pypi.org/project/labelgen/) {manifest.get('labelgen_version', '')} "
