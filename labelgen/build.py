@@ -12,7 +12,8 @@ Per scene, from its record (``OUT/records/<scene>.json``) and the two hashes:
   the stored metrics (the model is not loaded when no scene needs labelling);
 * label hash matches but the shard's metrics are older than ``METRICS_VERSION`` -> **upgrade** it:
   the new metrics are recomputed from the stored labels and it is re-judged
-  (:func:`labelgen.upgrade.upgrade_scene_metrics`; no model);
+  (:func:`labelgen.upgrade.upgrade_scene_metrics`; no model). Labels stored at a reduced
+  ``[output] label_long_side`` are **labelled** again instead: the metrics are defined at full size;
 * both match -> **keep** it (resumed).
 
 The model is identified from its files (:func:`labelgen.depth.model_fingerprint`), so deciding
@@ -191,8 +192,12 @@ def plan_build(req: BuildRequest, scenes: list[Scene], label_sha: str, label_met
                 plan.tampered.append(scene.id)
             plan.label.append(scene)
             continue
-        if metrics_outdated(rec):  # same labels, older metrics: recomputed from the stored labels
-            plan.upgrade.append((scene, rec))
+        if metrics_outdated(rec):
+            if req.config.output.label_long_side:
+                # labels stored at a reduced size: the full-resolution metrics need the model again
+                plan.label.append(scene)
+            else:  # same labels, older metrics: recomputed from the stored labels
+                plan.upgrade.append((scene, rec))
             continue
         thresholds = thresholds_for(req.config.filter, scene.dataset)
         vh = verdict_hash(thresholds, rules_identity())

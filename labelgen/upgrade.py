@@ -292,6 +292,12 @@ def metrics_outdated(rec: dict[str, Any]) -> bool:
     return rec.get("status") == "built" and record_metrics_version(rec) < METRICS_VERSION
 
 
+def stored_long_side(meta: dict[str, Any]) -> int:
+    """The ``[output] label_long_side`` a shard was written with (0: labels at full resolution)."""
+    value = (((meta.get("config") or {}).get("output")) or {}).get("label_long_side") or 0
+    return int(value)
+
+
 def _fit_of(meta: dict[str, Any]) -> Any:
     """The build's alignment method as a ``fit(d, l)`` (an old shard without one: plain ROE, the
     default of the labelgen that wrote it)."""
@@ -328,6 +334,16 @@ def upgrade_scene_metrics(out: Path, rec: dict[str, Any], thresholds: dict[str, 
     out = Path(out)
     path = out / rec["shard"]["path"]
     meta = read_shard_info(path).meta
+    long_side = stored_long_side(meta)
+    if long_side:
+        # the metrics are defined at full resolution (what a fresh build computes them at); labels
+        # stored at a reduced size no longer hold those pixels, so recomputing would change them
+        raise LabelgenError(
+            f"{path}: scene {rec.get('scene')!r} has metrics of an older labelgen and its labels are stored at "
+            f"label_long_side = {long_side}, not at full resolution, so they cannot be recomputed from the "
+            "stored labels; run `labelgen build` with the build's options on this folder (it relabels these "
+            "scenes with the model)"
+        )
     dataset = rec.get("dataset") or meta.get("dataset")
     if thresholds is None:
         recorded = (rec.get("verdicts") or {}).get("thresholds")

@@ -463,3 +463,33 @@ def test_an_old_metrics_build_upgrades_without_the_model_then_rejudges(injected_
         assert "nothing to do" in CliRunner().invoke(cli, ["upgrade", str(out)]).output
         result = CliRunner().invoke(cli, ["build", "--out", str(out), "--refilter", "--quiet"])
         assert result.exit_code == 0, result.output
+
+
+def test_old_metrics_of_labels_stored_at_a_reduced_size_are_relabelled_not_recomputed(injected_demo_build, tmp_path):
+    """The metrics are defined at full resolution; a 64-px label no longer holds those pixels, so
+    ``labelgen upgrade`` refuses (naming the build to run) and a build runs the model again, giving
+    the metrics of a fresh build exactly."""
+    world = injected_demo_build.parent / "world"
+    cfg = tmp_path / "small.toml"
+    cfg.write_text('[align]\nmethod = "roe"\n[output]\nlabel_long_side = 64\n')
+    fresh = tmp_path / "fresh"
+    _reset_counts()
+    assert _plain_build(world, fresh, cfg).exit_code == 0
+    out = tmp_path / "old"
+    shutil.copytree(fresh, out)
+    _to_old_metrics(out)
+    before = {p.name: p.read_bytes() for p in sorted((out / "shards").glob("*.parquet"))}
+    result = CliRunner().invoke(cli, ["upgrade", str(out)])
+    assert result.exit_code != 0
+    assert "label_long_side = 64" in result.output and "labelgen build" in result.output, result.output
+    assert {p.name: p.read_bytes() for p in sorted((out / "shards").glob("*.parquet"))} == before  # untouched
+    _reset_counts()
+    result = _plain_build(world, out, cfg)
+    assert result.exit_code == 0, result.output
+    assert "metrics upgraded" not in result.output and counting_model.CALLS["predict"] > 0
+    cols = ["image_path", "depth", *NEW, "accepted", "reasons"]
+    got = {r["image_path"]: r for r in read_build(out, cols).to_pylist()}
+    want = {r["image_path"]: r for r in read_build(fresh, cols).to_pylist()}
+    assert got == want
+    records = [json.loads(p.read_text()) for p in sorted((out / "records").glob("*.json"))]
+    assert all(r["metrics_version"] == METRICS_VERSION for r in records)
