@@ -100,6 +100,7 @@ from labelgen.manifests.schema import (
 from labelgen.manifests.shards import META_KEY, file_sha256, shard_name
 from labelgen.manifests.sparse_codec import decode_sparse, is_sparse_blob
 from labelgen.manifests.store import RECORDS_DIR, FolderSchemaError, check_schema, verdict_summary
+from labelgen.text import plural
 
 __all__ = [
     "LabelSet",
@@ -687,7 +688,7 @@ class LabelSet:
         return int(sum(s.rows for s in self._shards))
 
     def __repr__(self) -> str:
-        return f"LabelSet({str(self.out)!r}: {len(self.scenes)} scene(s), {len(self)} rows)"
+        return f"LabelSet({str(self.out)!r}: {plural(len(self.scenes), 'scene')}, {plural(len(self), 'row')})"
 
     # -- selection --------------------------------------------------------------------------
     def rows(

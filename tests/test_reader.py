@@ -612,7 +612,7 @@ def test_float_equality_and_unknown_names_are_errors_naming_the_fix(sim_build):
         list(labels.rows(frame_index="x"))
     with pytest.raises(ReaderError, match="where= takes a string"):
         list(labels.rows(where=0.1))
-    assert repr(labels) == f"LabelSet({str(sim_build)!r}: {len(labels.scenes)} scene(s), {len(labels)} rows)"
+    assert len(labels.scenes) == 1 and repr(labels) == f"LabelSet({str(sim_build)!r}: 1 scene, {len(labels)} rows)"
     # A pattern or rule no build can hold is a typo, not an empty selection.
     with pytest.raises(ReaderError, match=r"'sky' is never in patterns; patterns holds a, b, c, d, e, collapse"):
         list(labels.rows(where="abs_rel < 0.1 or not ('sky' in patterns)"))

@@ -78,7 +78,7 @@ def test_good_build_verifies_and_decodes_every_blob(build):
     assert report.blobs == n_blobs > 0
     result = _run(build)
     assert result.exit_code == 0, result.output
-    assert "OK" in result.output and "1 verdict tables" in result.output
+    assert "OK" in result.output and "1 shard, 1 verdict table, " in result.output
 
 
 @pytest.mark.parametrize("which", ["shard", "verdicts"])
@@ -162,6 +162,7 @@ def test_undecodable_depth_blob_is_detected_even_with_a_matching_checksum(copy):
     assert len(report.problems) == 1, report.lines()
     assert report.problems[0].path == f"shards/{shard.name}"
     assert f"depth blob of row {k}" in report.problems[0].message and "does not decode" in report.problems[0].message
+    assert ": FAILED (1 problem): " in report.lines()[-1], report.lines()[-1]
 
 
 def test_wrong_schema_version_and_row_count_are_problems(copy):

@@ -57,6 +57,7 @@ from labelgen.manifests.schema import KEY, VERDICT_FIELDS, shard_schema, verdict
 from labelgen.manifests.shards import META_KEY, file_sha256, shard_name
 from labelgen.manifests.store import RECORDS_DIR, FolderSchemaError, check_schema, verdict_summary
 from labelgen.reader import geometry_finite
+from labelgen.text import plural
 
 __all__ = ["verify_build", "VerifyReport", "Problem"]
 
@@ -96,11 +97,11 @@ class VerifyReport:
     def lines(self) -> list[str]:
         """Human-readable result: one line per problem and warning, then a summary line."""
         out = [f"PROBLEM {p}" for p in self.problems] + [f"warning {w}" for w in self.warnings]
-        status = "OK" if self.ok else f"FAILED ({len(self.problems)} problems)"
+        status = "OK" if self.ok else f"FAILED ({plural(len(self.problems), 'problem')})"
         images = f", {self.images} embedded images decoded" if self.images else ""
         out.append(
-            f"verify {self.out}: {status}: {self.shards} shards, {self.verdict_tables} verdict tables, "
-            f"{self.rows} rows, {self.blobs} depth blobs decoded{images}"
+            f"verify {self.out}: {status}: {plural(self.shards, 'shard')}, {plural(self.verdict_tables, 'verdict table')}, "
+            f"{plural(self.rows, 'row')}, {plural(self.blobs, 'depth blob')} decoded{images}"
         )
         return out
 
