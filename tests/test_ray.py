@@ -150,7 +150,7 @@ def test_actor_killed_mid_scene_is_retried_and_the_build_completes(ray_cluster, 
     attempts = {r.scene: r.attempts for r in summary.results}
     assert attempts[scene_id] == 2 and all(a == 1 for s, a in attempts.items() if s != scene_id)
     assert summary.manifest["retried_scenes"] == [{"scene": scene_id, "attempts": 2}]
-    assert "1 retried" in summary.line()
+    assert "; 1 scene retried" in summary.line()
     # Nothing half-written is left and the retried scene's rows equal the local build's.
     assert list((out / "shards").glob(".*tmp*")) == []
     ref, got = shard_rows(local_build), shard_rows(out)
