@@ -52,3 +52,12 @@ def moto_bucket(bucket: str) -> Iterator[Any]:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
+
+
+def objects(client: Any, bucket: str, prefix: str) -> dict[str, bytes]:
+    """Every object of ``bucket`` below ``prefix`` (key relative to the prefix -> bytes)."""
+    out: dict[str, bytes] = {}
+    for page in client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=prefix + "/"):
+        for obj in page.get("Contents", []):
+            out[obj["Key"][len(prefix) + 1 :]] = client.get_object(Bucket=bucket, Key=obj["Key"])["Body"].read()
+    return out

@@ -64,9 +64,11 @@ def make_model(dataset_root=None, model_spec=None, batch_size=None, device="auto
 # --- fixtures ------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def ray_cluster():
-    # Workers inherit the environment of the raylet started by ray.init: put tests/ on their path.
+def start_local_ray() -> None:
+    """``ray.init`` of a local cluster whose workers import this module (``--model python:test_ray:...``).
+
+    Workers inherit the environment of the raylet started by ray.init (the AWS_* variables too): put
+    tests/ on their path for the start only."""
     old = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = os.pathsep.join([str(TESTS)] + ([old] if old else []))
     try:
@@ -78,6 +80,11 @@ def ray_cluster():
             os.environ.pop("PYTHONPATH", None)
         else:
             os.environ["PYTHONPATH"] = old
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    start_local_ray()
     yield
     ray.shutdown()
 

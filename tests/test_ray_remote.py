@@ -10,21 +10,21 @@ through the environment would.
 from __future__ import annotations
 
 import io
-import os
 from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
 from buildkit import folder_files, tiny_world
-from s3kit import moto_bucket
+from s3kit import moto_bucket, objects
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'labelgen[ray]')")
 pytest.importorskip("moto.server", reason="moto[server] is not installed (pip install 'labelgen[test]')")
 pytest.importorskip("s3fs", reason="s3fs is not installed (pip install 'labelgen[remote]')")
 
+from test_ray import start_local_ray  # noqa: E402
+
 from labelgen.build import BuildRequest, run_build  # noqa: E402
 
-TESTS = Path(__file__).resolve().parent
 BUCKET = "labelgen-ray"
 MODEL = "python:test_ray:make_model"
 pytestmark = pytest.mark.slow  # a real Ray cluster: CI runs it (`pytest -m slow`)
@@ -34,15 +34,7 @@ pytestmark = pytest.mark.slow  # a real Ray cluster: CI runs it (`pytest -m slow
 def cluster_and_bucket():
     """A moto bucket, then a Ray cluster whose workers see its AWS_* variables and tests/."""
     with moto_bucket(BUCKET) as client:
-        old = os.environ.get("PYTHONPATH")
-        os.environ["PYTHONPATH"] = os.pathsep.join([str(TESTS)] + ([old] if old else []))
-        try:
-            ray.init(num_cpus=4, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
-        finally:
-            if old is None:
-                os.environ.pop("PYTHONPATH", None)
-            else:
-                os.environ["PYTHONPATH"] = old
+        start_local_ray()
         try:
             yield client
         finally:
@@ -51,14 +43,6 @@ def cluster_and_bucket():
 
 def _request(world: Path, out: str) -> BuildRequest:
     return BuildRequest(dataset="nuscenes", root=str(world), out=out, model=MODEL, version="v1.0-mini", workers=1)
-
-
-def _objects(client, prefix: str) -> dict[str, bytes]:
-    out: dict[str, bytes] = {}
-    for page in client.get_paginator("list_objects_v2").paginate(Bucket=BUCKET, Prefix=prefix + "/"):
-        for obj in page.get("Contents", []):
-            out[obj["Key"][len(prefix) + 1 :]] = client.get_object(Bucket=BUCKET, Key=obj["Key"])["Body"].read()
-    return out
 
 
 def test_a_ray_build_into_s3_gives_the_local_builds_rows_and_resumes_from_the_bucket(
@@ -73,7 +57,7 @@ def test_a_ray_build_into_s3_gives_the_local_builds_rows_and_resumes_from_the_bu
     summary = run_build(_request(world, out), executor="ray", show_progress=False, executor_options={"num_actors": 2})
     assert summary.ok, summary.line()
     assert [r.status for r in summary.results] == ["built"] * 3
-    objs = _objects(client, "ray")
+    objs = objects(client, BUCKET, "ray")
     assert not [k for k in objs if ".tmp-" in k], "no temporary object is ever created in the store"
     assert not [k for k in objs if k.startswith("claims/")], "the build released its claims"
     want = folder_files(local)
@@ -86,6 +70,6 @@ def test_a_ray_build_into_s3_gives_the_local_builds_rows_and_resumes_from_the_bu
 
     again = run_build(_request(world, out), executor="ray", show_progress=False, executor_options={"num_actors": 2})
     assert again.ok and [r.status for r in again.results] == ["skipped"] * 3
-    assert {k: v for k, v in _objects(client, "ray").items() if k.startswith("shards/")} == {
+    assert {k: v for k, v in objects(client, BUCKET, "ray").items() if k.startswith("shards/")} == {
         k: v for k, v in objs.items() if k.startswith("shards/")
     }

@@ -15,7 +15,7 @@ import pytest
 from buildkit import cli_build, folder_files, tiny_world
 from buildkit import nuscenes_build_args as _args
 from click.testing import CliRunner
-from s3kit import moto_bucket
+from s3kit import moto_bucket, objects
 
 pytest.importorskip("moto.server", reason="moto[server] is not installed (pip install 'labelgen[test]')")
 pytest.importorskip("s3fs", reason="s3fs is not installed (pip install 'labelgen[remote]')")
@@ -48,12 +48,7 @@ def reference(world, tmp_path_factory) -> Path:
 
 def _keys(client, prefix: str) -> dict[str, bytes]:
     """Every object below ``prefix`` (relative key -> bytes)."""
-    out: dict[str, bytes] = {}
-    for page in client.get_paginator("list_objects_v2").paginate(Bucket=BUCKET, Prefix=prefix + "/"):
-        for obj in page.get("Contents", []):
-            body = client.get_object(Bucket=BUCKET, Key=obj["Key"])["Body"].read()
-            out[obj["Key"][len(prefix) + 1 :]] = body
-    return out
+    return objects(client, BUCKET, prefix)
 
 
 def _remote_files(client, prefix: str) -> dict[str, bytes]:
