@@ -597,6 +597,30 @@ def test_where_filters_the_verdict_columns(sim_build, tmp_path):
     assert labels.stats.row_groups_read == 1 and labels.stats.row_groups_pruned == 2
 
 
+def test_an_arrow_expression_of_the_wrong_types_is_an_error_naming_the_expression(sim_build):
+    labels = LabelSet(sim_build)
+    with pytest.raises(ReaderError, match=r"rows\(where=.*camera.*\): the expression does not apply to the columns"):
+        list(labels.rows(where=pc.field("camera") < 3))
+
+
+def test_an_expression_arrow_cannot_prune_by_still_selects_its_rows(sim_build, monkeypatch):
+    """Row-group pruning is an optimisation: where Arrow cannot split a shard by the expression, every
+    group is read and the rows are filtered after (the same rows)."""
+    import labelgen.reader as reader_module
+
+    labels = LabelSet(sim_build)
+    want = [r.index for r in labels.rows(where=pc.field("frame_index") >= 2)]
+
+    def cannot_split(*a, **kw):
+        raise pa.ArrowNotImplementedError("no statistics pass for this expression")
+
+    # the one call of the pruning pass that reaches Arrow's dataset layer
+    monkeypatch.setattr(reader_module.storage, "arrow_filesystem", cannot_split)
+    labels = LabelSet(sim_build)
+    assert [r.index for r in labels.rows(where=pc.field("frame_index") >= 2)] == want
+    assert labels.stats.row_groups_pruned == 0 and labels.stats.row_groups_read == 3
+
+
 def test_float_equality_and_unknown_names_are_errors_naming_the_fix(sim_build):
     labels = LabelSet(sim_build)
     with pytest.raises(ReaderError, match=r"abs_rel is a float column .* rows\(where=\"abs_rel < 0.1\"\)"):

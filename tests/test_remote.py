@@ -252,6 +252,18 @@ def test_a_store_without_conditional_writes_is_refused_clearly(monkeypatch, s3):
         storage.create_if_absent(f"s3://{BUCKET}/x/claims/a.json", b"{}")
 
 
+def test_a_filesystem_whose_writes_take_no_create_mode_is_refused_clearly(monkeypatch, s3):
+    fs, _ = storage.remote_fs(f"s3://{BUCKET}/x")
+
+    def no_mode(path, data, **kw):  # an fsspec filesystem predating mode="create"
+        if "mode" in kw:
+            raise TypeError("pipe_file() got an unexpected keyword argument 'mode'")
+
+    monkeypatch.setattr(fs, "pipe_file", no_mode)
+    with pytest.raises(storage.ConditionalWriteUnsupported, match="does not support conditional writes"):
+        storage.create_if_absent(f"s3://{BUCKET}/x/claims/b.json", b"{}")
+
+
 def test_object_storage_without_its_packages_names_the_extra(monkeypatch):
     import fsspec.core
 
