@@ -24,12 +24,14 @@ The world is written to a temporary folder and renamed, so ``OUT/world`` is alwa
 
 from __future__ import annotations
 
+import inspect
 import json
 import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -87,34 +89,27 @@ def encode_mask_png(mask: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def world_parameters(
-    scenes: int = 2,
-    samples: int = 4,
-    seed: int = 0,
-    width: int = 480,
-    height: int = 270,
-    inject: bool = True,
-    inject_share: float = 0.3,
-    sweeps_between: int = 4,
-    jpeg_quality: int = 95,
-    ego_body: bool | None = None,
-    collapse_share: float = 0.05,
-) -> dict:
+def world_parameters(**arguments: Any) -> dict:
     """The generator's arguments as ``truth/world.json`` records them (``seed`` and ``parameters``):
-    equal parameters, the same world bytes (arguments as :func:`generate_world`)."""
+    equal parameters, the same world bytes. ``arguments``: keywords of :func:`generate_world` (its
+    defaults, the one copy of them, for the rest; ``out_dir`` and ``progress`` change no byte and are
+    not recorded)."""
+    bound = inspect.signature(generate_world).bind(None, **arguments)
+    bound.apply_defaults()
+    a = bound.arguments
     return {
-        "seed": int(seed),
+        "seed": int(a["seed"]),
         "parameters": {
-            "scenes": int(scenes),
-            "samples": int(samples),
-            "width": int(width),
-            "height": int(height),
-            "inject": bool(inject),
-            "inject_share": float(inject_share),
-            "sweeps_between": int(sweeps_between),
-            "jpeg_quality": int(jpeg_quality),
-            "ego_body": bool(inject if ego_body is None else ego_body),
-            "collapse_share": float(collapse_share),
+            "scenes": int(a["scenes"]),
+            "samples": int(a["samples"]),
+            "width": int(a["width"]),
+            "height": int(a["height"]),
+            "inject": bool(a["inject"]),
+            "inject_share": float(a["inject_share"]),
+            "sweeps_between": int(a["sweeps_between"]),
+            "jpeg_quality": int(a["jpeg_quality"]),
+            "ego_body": bool(a["inject"] if a["ego_body"] is None else a["ego_body"]),
+            "collapse_share": float(a["collapse_share"]),
             "keyframe_interval_us": KEYFRAME_INTERVAL_US,
             "version": VERSION,
         },
@@ -192,17 +187,17 @@ def generate_world(
     world_json: dict = {
         "generator": "labelgen.synthetic",
         **world_parameters(
-            scenes,
-            samples,
-            seed,
-            width,
-            height,
-            inject,
-            inject_share,
-            sweeps_between,
-            jpeg_quality,
-            with_body,
-            collapse_share,
+            scenes=scenes,
+            samples=samples,
+            seed=seed,
+            width=width,
+            height=height,
+            inject=inject,
+            inject_share=inject_share,
+            sweeps_between=sweeps_between,
+            jpeg_quality=jpeg_quality,
+            ego_body=with_body,
+            collapse_share=collapse_share,
         ),
         "scenes": [],
     }
