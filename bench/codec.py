@@ -41,6 +41,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from unittest import mock
 
 import cv2
 import numpy as np
@@ -105,22 +106,16 @@ def _logjxl_effort(effort: int) -> Encoder:
     """``jpegxl-log`` with another JPEG-XL effort (the same values; decoded by ``decode_depth``)."""
 
     def enc(depth: np.ndarray, sparse: bool) -> bytes:
-        old, C.LOGJXL_EFFORT = C.LOGJXL_EFFORT, effort
-        try:
+        with mock.patch.object(C, "LOGJXL_EFFORT", effort):
             return C.encode_depth(depth, "jpegxl-log")
-        finally:
-            C.LOGJXL_EFFORT = old
 
     return enc
 
 
 def _png16_opencv(depth: np.ndarray, sparse: bool) -> bytes:
     """``png16`` as OpenCV writes it (``PNG_WRITER = "opencv"``: the writer before labelgen's own)."""
-    old, C.PNG_WRITER = C.PNG_WRITER, "opencv"
-    try:
+    with mock.patch.object(C, "PNG_WRITER", "opencv"):
         return C.encode_depth(depth, "png16", sparse=sparse)
-    finally:
-        C.PNG_WRITER = old
 
 
 def _log_jls(depth: np.ndarray, sparse: bool) -> bytes:
