@@ -89,8 +89,9 @@ def _python(env: dict[str, str], code: str, cwd: Path) -> subprocess.CompletedPr
     )
 
 
-def _labelgen(env: dict[str, str], cwd: Path, *args: str) -> subprocess.CompletedProcess:
-    proc = subprocess.run(
+def _run_labelgen(env: dict[str, str], cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    """``labelgen ARGS`` in a subprocess with ``env`` (whatever its exit status)."""
+    return subprocess.run(
         [sys.executable, "-c", "import sys; from labelgen.cli import cli; sys.exit(cli())", *args],
         env=env,
         cwd=cwd,
@@ -98,6 +99,11 @@ def _labelgen(env: dict[str, str], cwd: Path, *args: str) -> subprocess.Complete
         text=True,
         timeout=600,
     )
+
+
+def _labelgen(env: dict[str, str], cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    """``labelgen ARGS`` in a subprocess; asserts it succeeded."""
+    proc = _run_labelgen(env, cwd, *args)
     assert proc.returncode == 0, f"labelgen {' '.join(args)} failed:\n{proc.stdout}\n{proc.stderr}"
     return proc
 
@@ -162,14 +168,7 @@ def test_core_commands_and_labelset_run_without_optional_packages(tmp_path: Path
     # A TorchScript model without torch: one error line naming the extra, not a traceback.
     (tmp_path / "m.pt").write_bytes(b"never loaded")
     args = nuscenes_build_args(demo / "world", tmp_path / "ts-labels", model=f"torchscript:{tmp_path / 'm.pt'}")
-    proc = subprocess.run(
-        [sys.executable, "-c", "import sys; from labelgen.cli import cli; sys.exit(cli())", *args],
-        env=env,
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    proc = _run_labelgen(env, tmp_path, *args)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert "labelgen: error: the TorchScript backend" in proc.stderr and "pip install 'labelgen[torch]'" in proc.stderr
 
