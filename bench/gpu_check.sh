@@ -14,7 +14,10 @@
 #   2. model-only vs full-pipeline images/s (bench/pipeline.py) on a 1600x900 demo world, labels stored at
 #      label_long_side = 518 and at full resolution;
 #   3. the finish pool's scaling: full-pipeline images/s with LABELGEN_FINISH_THREADS = 1, 2, 4, 8;
-#   4. the per-stage CPU table (bench/pipeline.py --stages-only --one-core) with this model.
+#   4. the per-stage CPU table (bench/pipeline.py --stages-only --one-core) with this model;
+#   5. the same network exported to ONNX, through labelgen's ONNX backend with its outputs decoded and
+#      resized on the GPU (IO binding + DLPack + torch) and on the host (cv2): images/s and host CPU of
+#      each (needs onnxruntime-gpu; skipped, and said so, when onnxruntime has no CUDA provider).
 # The MoGe-2 backend itself (moge:PATH) needs the moge package and a checkpoint; when MOGE is set to a
 # checkpoint path it is measured too (model-only vs pipeline).
 #
@@ -130,6 +133,21 @@ if not path.exists():
     with torch.inference_mode():
         traced = torch.jit.trace(net, torch.rand(1, 3, *hw, device=device, dtype=dtype), check_trace=False)
     traced.save(str(path))
+    try:  # the same network for the ONNX backend (section 5), where onnxruntime can run it on this device
+        import warnings
+
+        import onnxruntime
+
+        if smoke or "CUDAExecutionProvider" in onnxruntime.get_available_providers():
+            with warnings.catch_warnings(), torch.inference_mode():
+                warnings.simplefilter("ignore")
+                torch.onnx.export(net, (torch.rand(1, 3, *hw, device=device, dtype=dtype),), str(path.with_suffix(".onnx")),
+                                  input_names=["image"], output_names=["depth", "mask"],
+                                  dynamic_axes={"image": {0: "batch"}, "depth": {0: "batch"}, "mask": {0: "batch"}},
+                                  opset_version=17, dynamo=False)
+            print(f"{path.with_suffix('.onnx').name}: exported for the ONNX backend")
+    except Exception as e:  # noqa: BLE001 - section 5 says it is skipped
+        print(f"ONNX export skipped: {type(e).__name__}: {e}")
     tokens = cfg["grid"][0] * cfg["grid"][1]
     gflop = 2 * cfg["depth"] * (tokens * 12 * cfg["dim"] ** 2 + 2 * tokens**2 * cfg["dim"]) / 1e9
     print(f"{path.name}: {n / 1e6:.1f} M parameters, {tokens} tokens, input {hw[0]}x{hw[1]}, "
@@ -165,6 +183,17 @@ done
 
 echo "== per-stage CPU (one core; the model row is the GPU network, timed in CPU time)"
 run "$PY" "${BENCH[@]}" --stages-only --one-core --stage-repeat 2 --label-long-side "$SIDES"
+
+echo "== ONNX backend: outputs resized on the device vs on the host (labels at ${SIDES%%,*})"
+if [ -f "${MODEL%.pt}.onnx" ]; then
+  ONNX_BENCH=(bench/pipeline.py --root "$ROOT" --model "onnx:${MODEL%.pt}.onnx" --device "$DEVICE" --batch-size "$BATCH")
+  for where in device host; do
+    echo "-- --resize-on $where"
+    run "$PY" "${ONNX_BENCH[@]}" --repeat 2 --label-long-side "${SIDES%%,*}" --resize-on "$where"
+  done
+else
+  echo "skipped: no ONNX export (onnxruntime without CUDAExecutionProvider, or the export failed: see above)"
+fi
 
 if [ -n "${MOGE:-}" ] && [ "$SMOKE" = 0 ]; then
   echo "== MoGe-2 checkpoint $MOGE (moge: backend), fp16"

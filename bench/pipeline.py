@@ -162,7 +162,12 @@ def make_model(args, root: Path):
         from labelgen.depth.moge import MoGeModel
 
         return MoGeModel(args.model[5:], batch_size=args.batch_size, device=args.device, fp16=args.fp16)
-    return load_model(args.model, dataset_root=str(root), batch_size=args.batch_size, device=args.device)
+    model = load_model(args.model, dataset_root=str(root), batch_size=args.batch_size, device=args.device)
+    if args.resize_on != "default":  # ONNX / TorchScript: where outputs are decoded and resized
+        if not hasattr(model, "resize_on_device"):
+            raise SystemExit(f"--resize-on {args.resize_on}: the {model.identity.get('backend')} backend has no choice")
+        model.resize_on_device = args.resize_on == "device"
+    return model
 
 
 def all_inputs(adapter, scenes) -> list[DepthInput]:
@@ -179,24 +184,25 @@ def all_inputs(adapter, scenes) -> list[DepthInput]:
     return inputs
 
 
-def model_only(model, inputs: list[DepthInput], repeat: int) -> tuple[int, float]:
+def model_only(model, inputs: list[DepthInput], repeat: int) -> tuple[int, float, float]:
     bs = model.batch_size
     for _ in range(3):  # warm-up (cuDNN autotune, lazy init, TorchScript's profiling runs)
         model.predict(inputs[:bs])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     for _ in range(repeat):
         for i in range(0, len(inputs), bs):
             model.predict(inputs[i : i + bs])
             n += len(inputs[i : i + bs])
-    return n, time.perf_counter() - t0
+    return n, time.perf_counter() - t0, time.process_time() - c0
 
 
-def full_pipeline(out: Path, adapter, scenes, model, cfg, repeat: int, write: bool) -> tuple[int, float]:
+def full_pipeline(out: Path, adapter, scenes, model, cfg, repeat: int, write: bool) -> tuple[int, float, float]:
+    """(images, wall seconds, host CPU seconds of the process) of ``repeat`` passes over the scenes."""
     (out / "shards").mkdir(parents=True, exist_ok=True)
     next(iter(iter_scene_rows(adapter, scenes[0], model, cfg)))  # warm-up
     meta = {"config": cfg.to_dict()}  # the codecs recorded are the config's
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     for _ in range(repeat):
         for scene in scenes:
@@ -206,7 +212,7 @@ def full_pipeline(out: Path, adapter, scenes, model, cfg, repeat: int, write: bo
                 n += write_shard(path, (r.label_row() for r in rows), {**meta, "scene": scene.id}).rows
             else:
                 n += sum(1 for _ in rows)
-    return n, time.perf_counter() - t0
+    return n, time.perf_counter() - t0, time.process_time() - c0
 
 
 @functools.lru_cache(maxsize=1)
@@ -385,6 +391,12 @@ def main() -> None:
     ap.add_argument(
         "--model", default="slow", help="'slow' (sleeping wrapper), or a --model spec (moge:PATH, onnx:...)"
     )
+    ap.add_argument(
+        "--resize-on",
+        choices=("default", "host", "device"),
+        default="default",
+        help="ONNX / TorchScript models: decode and resize outputs on the host (cv2) or the model's device (torch)",
+    )
     ap.add_argument("--per-image-ms", type=float, default=40.0, help="sleep per image of the slow model")
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--device", default="auto")
@@ -429,22 +441,33 @@ def main() -> None:
     h, w = inputs[0].image.shape[:2]
     print(
         f"data: {what}, {len(inputs)} images of {w}x{h}; model: {model.identity.get('backend')} batch {model.batch_size}"
+        + (
+            f", outputs resized on the {'device' if model.resize_on_device else 'host'}"
+            if hasattr(model, "resize_on_device")
+            else ""
+        )
     )
 
     if not args.stages_only:
-        n_m, s_m = model_only(model, inputs, args.repeat)
-        n_p, s_p = full_pipeline(out, adapter, scenes, model, cfg, args.repeat, write=False)
-        n_b, s_b = full_pipeline(out, adapter, scenes, model, cfg, args.repeat, write=True)
+        n_m, s_m, c_m = model_only(model, inputs, args.repeat)
+        n_p, s_p, c_p = full_pipeline(out, adapter, scenes, model, cfg, args.repeat, write=False)
+        n_b, s_b, c_b = full_pipeline(out, adapter, scenes, model, cfg, args.repeat, write=True)
         base = n_m / s_m
         print()
-        print(f"| {'measurement':<38} | {'images':>6} | {'seconds':>8} | {'images/s':>8} | {'vs model-only':>13} |")
-        print(f"|{'-' * 40}|{'-' * 8}|{'-' * 10}|{'-' * 10}|{'-' * 15}|")
-        for name, n, s in (
-            ("model only (predict on decoded images)", n_m, s_m),
-            ("pipeline rows (iter_scene_rows)", n_p, s_p),
-            ("pipeline + shard write", n_b, s_b),
+        print(
+            f"| {'measurement':<38} | {'images':>6} | {'seconds':>8} | {'images/s':>8} | {'vs model-only':>13} "
+            f"| {'host CPU ms/image':>17} |"
+        )
+        print(f"|{'-' * 40}|{'-' * 8}|{'-' * 10}|{'-' * 10}|{'-' * 15}|{'-' * 19}|")
+        for name, n, s, c in (
+            ("model only (predict on decoded images)", n_m, s_m, c_m),
+            ("pipeline rows (iter_scene_rows)", n_p, s_p, c_p),
+            ("pipeline + shard write", n_b, s_b, c_b),
         ):
-            print(f"| {name:<38} | {n:>6} | {s:>8.2f} | {n / s:>8.1f} | {100 * (n / s) / base:>12.1f}% |")
+            print(
+                f"| {name:<38} | {n:>6} | {s:>8.2f} | {n / s:>8.1f} | {100 * (n / s) / base:>12.1f}% "
+                f"| {1000 * c / n:>17.1f} |"
+            )
 
     if args.stages or args.stages_only:
         results = {}

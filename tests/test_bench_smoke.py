@@ -43,12 +43,20 @@ def test_benchmark_smoke_run_prints_its_table(name):
 @pytest.mark.slow
 def test_gpu_check_script_smoke_runs_on_the_cpu(tmp_path):
     """bench/gpu_check.sh --smoke: the GPU script's own steps (network built with torch, TorchScript
-    through the pipeline, finish-pool scaling, stage table) with a tiny network on the CPU."""
+    through the pipeline, finish-pool scaling, stage table, the ONNX export run with its outputs resized
+    on the device and on the host) with a tiny network on the CPU."""
     env = {**os.environ, "WORK": str(tmp_path / "gpu-check"), "PY": sys.executable}
     proc = subprocess.run(
         ["bash", str(BENCH / "gpu_check.sh"), "--smoke"], capture_output=True, text=True, timeout=900, env=env
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     assert "Traceback" not in proc.stderr, proc.stderr[-4000:]
-    for line in ("== finish-pool scaling", "LABELGEN_FINISH_THREADS=2", "CPU per image without the model", "== done"):
+    for line in (
+        "== finish-pool scaling",
+        "LABELGEN_FINISH_THREADS=2",
+        "CPU per image without the model",
+        "model: onnx batch 2, outputs resized on the device",
+        "model: onnx batch 2, outputs resized on the host",
+        "== done",
+    ):
         assert line in proc.stdout, proc.stdout[-3000:]

@@ -6,11 +6,16 @@ The model's input shape decides the resize: a fixed (H, W) in the graph is used 
 ``input_size`` must agree), symbolic H/W use the spec's long-side / multiple-of rule. A fixed batch
 dimension is honoured (short batches are padded). float16 models get float16 input.
 
-Outputs come back as host (numpy) arrays: ``InferenceSession.run`` copies them off the GPU at the
-model's resolution (small: 294 x 518 per image for the default dynamic rule), and the shared cv2
-path of :class:`~labelgen.depth.runner.BatchedDepthRunner` resizes them to the image size on the
-host (the TorchScript backend does that on the device instead). Keeping them on the GPU would need
-onnxruntime's IO binding plus a GPU resize outside onnxruntime; not done.
+Where the outputs are decoded and resized (``resize_on_device``):
+
+* on the host (the default on the CPU): ``InferenceSession.run`` returns numpy arrays at the model's
+  resolution and the shared cv2 path of :class:`~labelgen.depth.runner.BatchedDepthRunner` resizes
+  them to the image size;
+* on the model's device (the default on CUDA when torch with CUDA is installed): the outputs are
+  bound to the session's device with onnxruntime's IO binding, handed to torch through DLPack (no
+  copy) and decoded and resized there by :func:`labelgen.depth.device_decode.decode_on_device` (the
+  TorchScript backend's path: the same rules, within 5e-4 relative of the host path); only the
+  full-size depth and mask cross to the host. Without torch the host path runs.
 """
 
 from __future__ import annotations
@@ -21,8 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from labelgen.depth.device_decode import decode_on_device
 from labelgen.depth.runner import BatchedDepthRunner
 from labelgen.depth.spec import ModelLoadError, ModelSpec, ModelSpecError, onnx_external_data_hashes
+from labelgen.errors import require_extra
 
 __all__ = ["OnnxDepthModel", "default_providers"]
 
@@ -73,6 +80,9 @@ class OnnxDepthModel(BatchedDepthRunner):
 
     ``batch_size``: explicit value, else the spec's, else 4. ``providers`` overrides ``device``.
     ``intra_op_threads``: onnxruntime CPU threads per session (default min(8, cores)).
+    ``resize_on_device``: decode and resize the outputs on the session's device with torch (module
+    docstring); default: on when the session runs on CUDA and torch sees a CUDA GPU. ``True`` on the
+    CPU runs the same torch path there (needs torch).
     """
 
     backend = "onnx"
@@ -86,6 +96,7 @@ class OnnxDepthModel(BatchedDepthRunner):
         *,
         device: str = "auto",
         intra_op_threads: int | None = None,
+        resize_on_device: bool | None = None,
     ) -> None:
         import onnxruntime as ort
 
@@ -103,6 +114,12 @@ class OnnxDepthModel(BatchedDepthRunner):
                 "the file may be truncated or not ONNX: re-export or re-copy it"
             ) from e
         self.providers = self.session.get_providers()
+        self._out_device, self._out_device_id = _session_device(self.session)
+        if resize_on_device is None:
+            resize_on_device = self._out_device == "cuda" and _torch_sees_cuda()
+        elif resize_on_device:
+            require_extra("torch", "torch", "resizing ONNX outputs on the device (resize_on_device=True)")
+        self.resize_on_device = bool(resize_on_device)
         self._finish_setup(self._complete_spec())
         external = onnx_external_data_hashes(self.path)
         if external:
@@ -166,6 +183,43 @@ class OnnxDepthModel(BatchedDepthRunner):
         updates["output_names"] = names
         return spec.with_updates(**updates)
 
-    def _forward(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        outs = self.session.run(self._output_names, {self._input_name: x.astype(self._input_dtype, copy=False)})
+    def _forward(self, x: np.ndarray) -> tuple[Any, Any]:
+        x = x.astype(self._input_dtype, copy=False)
+        if self.resize_on_device:
+            outs = self._run_bound(x)
+        else:
+            outs = self.session.run(self._output_names, {self._input_name: x})
         return outs[0], outs[1] if len(outs) > 1 else None
+
+    def _run_bound(self, x: np.ndarray) -> list[Any]:
+        """Run with the outputs left on the session's device; returns them as torch tensors (DLPack)."""
+        import torch
+
+        io = self.session.io_binding()
+        io.bind_cpu_input(self._input_name, x)
+        for name in self._output_names:
+            io.bind_output(name, self._out_device, self._out_device_id)
+        self.session.run_with_iobinding(io)
+        # OrtValue.to_dlpack lives on the binding's value (public wrappers keep it in ``_ortvalue``)
+        return [torch.from_dlpack(getattr(v, "_ortvalue", v).to_dlpack()) for v in io.get_outputs()]
+
+    def _decode(self, depth_m: Any, mask_m: Any, inp: Any) -> Any:
+        if not self.resize_on_device:
+            return super()._decode(depth_m, mask_m, inp)
+        return decode_on_device(self.spec, depth_m, mask_m, inp)
+
+
+def _session_device(session: Any) -> tuple[str, int]:
+    """``("cuda", device_id)`` when the session's first provider is CUDA, else ``("cpu", 0)``."""
+    if session.get_providers()[0] != "CUDAExecutionProvider":
+        return "cpu", 0
+    options = session.get_provider_options().get("CUDAExecutionProvider", {})
+    return "cuda", int(options.get("device_id", 0) or 0)
+
+
+def _torch_sees_cuda() -> bool:
+    try:
+        import torch
+    except ImportError:
+        return False
+    return bool(torch.cuda.is_available())

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -150,7 +151,7 @@ class BatchedDepthRunner(ABC):
         if self.fixed_batch is not None and n > self.fixed_batch:  # the graph takes exactly that many
             parts = [self._run_batch(x[s : s + self.fixed_batch]) for s in range(0, n, self.fixed_batch)]
             masks = [m for _, m in parts]
-            return np.concatenate([d for d, _ in parts]), None if masks[0] is None else np.concatenate(masks)
+            return _concat([d for d, _ in parts]), None if masks[0] is None else _concat(masks)
         if self.fixed_batch is not None and n < self.fixed_batch:
             # Pad with copies of the last image; their outputs are dropped below.
             x = np.concatenate([x, np.repeat(x[-1:], self.fixed_batch - n, axis=0)])
@@ -216,3 +217,12 @@ class BatchedDepthRunner(ABC):
         depth *= mask  # zero outside the mask (0 = no depth); cheaper than boolean-index assignment
         # Without a mask output the mask only marks usable depth: not a model mask (overlap cannot measure).
         return DepthOutput(depth=depth, mask=mask, mask_source="none" if mask_m is None else "model")
+
+
+def _concat(parts: list[Any]) -> Any:
+    """Concatenate batch outputs: numpy arrays on the host, torch tensors where they are (device paths)."""
+    if isinstance(parts[0], np.ndarray):
+        return np.concatenate(parts)
+    import torch
+
+    return torch.cat(parts)
