@@ -127,3 +127,22 @@ def test_onnx_device_outputs_are_bound_not_copied_through_run(tmp_path, monkeypa
     monkeypatch.setattr(device.session, "run", refuse)
     out = device.predict(_inputs(*_images(4)))
     assert all(isinstance(o, DepthOutput) for o in out), out
+
+
+def test_onnx_resize_on_device_default_needs_cuda_torch_and_dlpack(tmp_path, monkeypatch):
+    """The default turns the device path on only for a CUDA session with torch seeing a GPU and an
+    onnxruntime that has DLPack; asking for it without DLPack is a one-line load error."""
+    import labelgen.depth.onnx_backend as ob
+    from labelgen.depth.spec import ModelLoadError
+
+    path = make_onnx_depth_model(tmp_path / "d.onnx", dynamic=True)
+    monkeypatch.setattr(ob, "_session_device", lambda session: ("cuda", 0))
+    monkeypatch.setattr(ob, "_torch_sees_cuda", lambda: True)
+    assert OnnxDepthModel(path, device="cpu").resize_on_device is True
+    monkeypatch.setattr(ob, "_has_dlpack", lambda: False)
+    assert OnnxDepthModel(path, device="cpu").resize_on_device is False  # the host path instead
+    with pytest.raises(ModelLoadError, match="DLPack"):
+        OnnxDepthModel(path, device="cpu", resize_on_device=True)
+    monkeypatch.setattr(ob, "_has_dlpack", lambda: True)
+    monkeypatch.setattr(ob, "_torch_sees_cuda", lambda: False)
+    assert OnnxDepthModel(path, device="cpu").resize_on_device is False

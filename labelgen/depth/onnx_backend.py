@@ -116,9 +116,14 @@ class OnnxDepthModel(BatchedDepthRunner):
         self.providers = self.session.get_providers()
         self._out_device, self._out_device_id = _session_device(self.session)
         if resize_on_device is None:
-            resize_on_device = self._out_device == "cuda" and _torch_sees_cuda()
+            resize_on_device = self._out_device == "cuda" and _torch_sees_cuda() and _has_dlpack()
         elif resize_on_device:
             require_extra("torch", "torch", "resizing ONNX outputs on the device (resize_on_device=True)")
+            if not _has_dlpack():
+                raise ModelLoadError(
+                    f"{self.path}: resize_on_device=True needs an onnxruntime with DLPack (OrtValue.to_dlpack); "
+                    f"onnxruntime {ort.__version__} has none: upgrade it or leave resize_on_device off"
+                )
         self.resize_on_device = bool(resize_on_device)
         self._finish_setup(self._complete_spec())
         external = onnx_external_data_hashes(self.path)
@@ -215,6 +220,13 @@ def _session_device(session: Any) -> tuple[str, int]:
         return "cpu", 0
     options = session.get_provider_options().get("CUDAExecutionProvider", {})
     return "cuda", int(options.get("device_id", 0) or 0)
+
+
+def _has_dlpack() -> bool:
+    """Whether this onnxruntime can hand its values to torch without a copy (OrtValue.to_dlpack)."""
+    from onnxruntime.capi import onnxruntime_pybind11_state as C
+
+    return hasattr(C.OrtValue, "to_dlpack")
 
 
 def _torch_sees_cuda() -> bool:
