@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from labelgen.depth.device_decode import decode_on_device
 from labelgen.depth.runner import BatchedDepthRunner
 from labelgen.depth.spec import ModelLoadError, ModelSpec, ModelSpecError, onnx_external_data_hashes
 from labelgen.errors import require_extra
@@ -207,11 +206,6 @@ class OnnxDepthModel(BatchedDepthRunner):
         self.session.run_with_iobinding(io)
         # OrtValue.to_dlpack lives on the binding's value (public wrappers keep it in ``_ortvalue``)
         return [torch.from_dlpack(getattr(v, "_ortvalue", v).to_dlpack()) for v in io.get_outputs()]
-
-    def _decode(self, depth_m: Any, mask_m: Any, inp: Any) -> Any:
-        if not self.resize_on_device:
-            return super()._decode(depth_m, mask_m, inp)
-        return decode_on_device(self.spec, depth_m, mask_m, inp)
 
 
 def _session_device(session: Any) -> tuple[str, int]:

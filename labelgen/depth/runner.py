@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from labelgen.depth.base import DepthInput, DepthModelError, DepthOutput, _brief, predict_checked
+from labelgen.depth.device_decode import decode_on_device
 from labelgen.depth.resize import dynamic_input_size, resize_depth, resize_image, resize_mask
 from labelgen.depth.spec import ModelLoadError, ModelSpec, ModelSpecError, resolve_spec, sha256_file
 
@@ -57,6 +58,9 @@ class BatchedDepthRunner(ABC):
     """
 
     backend: str = ""
+    # decode and resize the outputs on the model's device (labelgen.depth.device_decode: the backend's
+    # forward then returns torch tensors there) instead of the host cv2 path below
+    resize_on_device: bool = False
 
     path: Path
     spec: ModelSpec
@@ -177,9 +181,13 @@ class BatchedDepthRunner(ABC):
             raise _BatchOutputError(f"{what} output is empty (shape {arr.shape})")
         return arr
 
-    def _decode(self, depth_m: np.ndarray, mask_m: np.ndarray | None, inp: DepthInput) -> DepthOutput:
+    def _decode(self, depth_m: Any, mask_m: Any, inp: DepthInput) -> DepthOutput:
         """One image's raw model output (model resolution) -> output at image resolution (validated
-        afterwards by :func:`~labelgen.depth.base.predict_checked`)."""
+        afterwards by :func:`~labelgen.depth.base.predict_checked`): on the model's device with
+        :func:`~labelgen.depth.device_decode.decode_on_device` when :attr:`resize_on_device`, else here
+        with cv2."""
+        if self.resize_on_device:
+            return decode_on_device(self.spec, depth_m, mask_m, inp)
         spec = self.spec
         height, width = inp.image.shape[:2]
         depth_m = depth_m.astype(np.float32, copy=False)

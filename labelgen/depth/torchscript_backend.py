@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.depth.device_decode import decode_on_device
 from labelgen.depth.runner import BatchedDepthRunner
 from labelgen.depth.spec import ModelLoadError, ModelSpec, ModelSpecError
 from labelgen.errors import require_extra
@@ -89,11 +88,6 @@ class TorchScriptDepthModel(BatchedDepthRunner):
             if self.resize_on_device:  # stays on the device: _decode resizes it there
                 return self._check_tensor(depth, "depth"), None if mask is None else self._check_tensor(mask, "mask")
             return self._to_numpy(depth, "depth"), None if mask is None else self._to_numpy(mask, "mask")
-
-    def _decode(self, depth_m, mask_m, inp):
-        if not self.resize_on_device:
-            return super()._decode(depth_m, mask_m, inp)
-        return decode_on_device(self.spec, depth_m, mask_m, inp)
 
     @staticmethod
     def _check_tensor(t, what: str):
