@@ -265,7 +265,7 @@ def transcode_build(out: Path, depth_codec: str) -> str:
         done += 1
     write_manifest(out, build_manifest(out))
     if not done:
-        return f"{out}: every scene's depth is already in {target} ({already} scenes); nothing to transcode"
+        return f"{out}: every scene's depth is already in {target} ({plural(already, 'scene')}); nothing to transcode"
     return (
         f"transcoded the depth of {plural(done, 'scene')} from {', '.join(sorted(sources))} to {target} "
         f"({already} already in {target}; no model run, label and verdict hashes unchanged)"

@@ -32,6 +32,7 @@ from labelgen.manifests.codec import (
     quantise_depth256,
     sniff_codec,
 )
+from labelgen.text import plural
 
 NUSCENES = Path(__file__).parents[1] / ".." / "shared" / "data" / "real" / "nuscenes"
 LOSSLESS = ("png16", "jpegls", "jpegxl")  # the same uint16 round(d * 256)
@@ -346,6 +347,8 @@ def test_upgrade_transcodes_to_jpegls_without_a_model(world, png16_build, tmp_pa
         assert (out / "verdicts" / p.name).read_bytes() == p.read_bytes()
     again = CliRunner().invoke(cli, ["upgrade", str(out), "--depth-codec", "jpegls"])
     assert again.exit_code == 0 and "nothing to transcode" in again.output
+    n = len(list((out / "shards").glob("*.parquet")))
+    assert f"({plural(n, 'scene')})" in again.output
     # an interrupted run (shard renamed, record not yet rewritten) is finished by re-running
     scene = after[0]["scene"]
     rec = read_record(out, scene)
