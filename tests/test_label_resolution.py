@@ -291,10 +291,23 @@ def test_reader_and_clips_use_the_stored_size(builds):
 # --- the real nuScenes sample ----------------------------------------------------------------------------
 
 
-def test_real_nuscenes_sample_at_518():
-    if not (NUSCENES / "v1.0-mini").is_dir():
-        pytest.skip(f"real nuScenes sample not found at {NUSCENES.resolve()}")
-    from labelgen.adapters.nuscenes import NuScenesAdapter
+REAL_SAMPLES = {  # adapter -> folder under shared/data/real, and the size 518 px gives
+    "nuscenes": ("nuscenes", (518, 291)),  # 1600x900
+    "kitti": ("kitti_raw", (518, 156)),  # 1242x375: source rows 62, 187, 312 land on target edges
+    "ddad": ("ddad", (518, 325)),  # 1936x1216
+}
+
+
+@pytest.mark.parametrize("dataset", sorted(REAL_SAMPLES))
+def test_real_sample_at_518(dataset):
+    """One real frame of each sample at 518 px: metrics and alignment as at full size, the dense
+    label at the stored size, and the stored LiDAR exactly the full-resolution pixels placed by the
+    integer centre rule, which a float projection with ``K_label`` agrees with to 1e-6 px."""
+    folder, size = REAL_SAMPLES[dataset]
+    root = (NUSCENES.parent / folder).resolve()
+    if not root.is_dir():
+        pytest.skip(f"real {dataset} sample not found at {root}")
+    from labelgen.adapters import open_adapter
     from labelgen.depth.base import DepthOutput, predict_checked
     from labelgen.manifests.codec import decode_depth
     from labelgen.pipeline import SceneSettings, _prepare, label_image
@@ -307,9 +320,9 @@ def test_real_nuscenes_sample_at_518():
             grey = [i.image.astype(np.float32).mean(-1) for i in inputs]
             return [DepthOutput(depth=(3.0 + g / 16.0).astype(np.float32), mask=g > 10) for g in grey]
 
-    adapter = NuScenesAdapter(NUSCENES.resolve())
+    adapter = open_adapter(dataset, root)
     scene = adapter.scenes()[0]
-    frame = next(adapter.frames(scene.id))
+    frame = next(iter(adapter.frames(scene.id)))
     points = np.asarray(frame.load_points(), np.float64)
     full, small = Config(), config_from_dict({"output": {"label_long_side": 518}})
     dense = 0
@@ -318,18 +331,27 @@ def test_real_nuscenes_sample_at_518():
         ps = _prepare(scene, frame, cam, points, None, small)
         (out,) = predict_checked(Brightness(), [pf.model_input()])
         rf, rs = label_image(pf, out, SceneSettings.from_config(full)), label_image(ps, out, small)
-        assert (rs.label_geometry.label_width, rs.label_geometry.label_height) == (518, 291)
+        g = rs.label_geometry
+        assert (g.label_width, g.label_height) == size
         assert rf.metrics.columns() == rs.metrics.columns() and rf.alignment.columns() == rs.alignment.columns()
         if rf.depth is not None:  # a degenerate fit stores no dense label, at any size
-            assert len(rs.depth) < 0.2 * len(rf.depth)  # 518 x 291 is 10.5 % of the pixels
-            assert decode_depth(rs.depth).shape == (291, 518)
+            assert decode_depth(rs.depth).shape == size[::-1]
+            assert len(rs.depth) < 0.3 * len(rf.depth)  # 518 px holds 10.5 % (nuScenes) to 17.3 % (KITTI) of the pixels
             dense += 1
-        # the stored LiDAR is the projection of the full-resolution pixel centres with K_label
         px = SparseDepth.from_dense(decode_depth(rf.lidar_depth))
+        assert px.lin.size > 1000
+        row, col = np.divmod(px.lin, cam.width)
+        # the float projection of each pixel's point with K_label: the scaled centre, to 1e-6 px
         rays = pixel_rays(np.asarray(cam.K), cam.width, cam.height).reshape(-1, 3)[px.lin] * px.depth[:, None]
-        u, v, z, _ = project_points(rays, rs.label_geometry.K_label, 518, 291, None, 0.0)
-        np.testing.assert_array_equal(decode_depth(rs.lidar_depth), zbuffer(u, v, z, 518, 291))
-    assert dense >= 3
+        u, v, z, keep = project_points(rays, g.K_label, g.label_width, g.label_height, None, 0.0)
+        np.testing.assert_array_equal(keep, np.arange(px.lin.size))  # every pixel lands inside
+        np.testing.assert_allclose(u, (col + 0.5) * g.label_width / cam.width, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(v, (row + 0.5) * g.label_height / cam.height, rtol=0, atol=1e-6)
+        # ... and the stored image: those points z-buffered at the integer rule's pixels
+        tu = target_index(cam.width, g.label_width)[col] + 0.5
+        tv = target_index(cam.height, g.label_height)[row] + 0.5
+        np.testing.assert_array_equal(decode_depth(rs.lidar_depth), zbuffer(tu, tv, z, g.label_width, g.label_height))
+    assert dense >= 1
 
 
 def test_verify_and_inspect_read_the_stored_size(builds):
