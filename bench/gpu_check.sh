@@ -181,6 +181,10 @@ for threads in 1 2 4 8; do
   LABELGEN_FINISH_THREADS=$threads run "$PY" "${BENCH[@]}" --repeat 1 --label-long-side "${SIDES%%,*}" | grep -E "^data|^\| (model only|pipeline)"
 done
 
+echo "== finish pool alone (label_image in k threads, no model or prepare thread; libraries one thread each)"
+if [ "$SMOKE" = 1 ]; then COUNTS="1,2"; else COUNTS="1,2,4,8,16"; fi
+run "$PY" "${BENCH[@]}" --finish-scaling "$COUNTS" --one-core --repeat 2 --label-long-side "$SIDES"
+
 echo "== per-stage CPU (one core; the model row is the GPU network, timed in CPU time)"
 run "$PY" "${BENCH[@]}" --stages-only --one-core --stage-repeat 2 --label-long-side "$SIDES"
 

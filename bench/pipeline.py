@@ -14,6 +14,7 @@ without the sleep.
         --one-core --label-long-side 0,518                      # CPU per stage, full size and 518
     .venv/bin/python bench/pipeline.py --root PATH/TO/nuscenes --stages-only --one-core --label-long-side 0,518
     .venv/bin/python bench/pipeline.py --model moge:/tmp/moge.pt --device cuda --fp16   # on a GPU
+    .venv/bin/python bench/pipeline.py --finish-scaling 1,2,4,8 --one-core   # the finish pool alone
 
 ``--stages`` runs every stage serially on one thread with the pipeline's own functions and reports
 CPU time (``time.process_time``: every thread of the process, so a library's helper threads count)
@@ -263,6 +264,56 @@ def _stage_pass_all(adapter, scenes, model, cfg, out: Path):
     return total, n_img, sizes
 
 
+def finish_scaling(adapter, scenes, model, cfg, threads: list[int], repeat: int) -> list[tuple[int, float, float]]:
+    """The finish pool alone: :func:`label_image` (align, metrics, resample, encode) over the
+    prepared images and their model outputs, in a ``ThreadPoolExecutor`` of ``k`` threads as the
+    pipeline's finish pool runs it, without the model or the prepare thread. How far it scales with
+    ``k`` is what the GIL leaves (cv2, numba's kernels and most of numpy release it). Returns
+    ``(k, images/s, CPU ms per image)`` for every ``k``."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from labelgen.depth.base import predict_checked
+    from labelgen.pipeline import PendingImage, SceneSettings, _prepare, label_image
+
+    settings = SceneSettings.from_config(cfg)
+    inner = getattr(model, "inner", model)  # no sleep: the outputs are computed once, before timing
+    work = []
+    for scene in scenes:
+        for frame in adapter.frames(scene.id):
+            points = np.asarray(frame.load_points(), np.float64)
+            pend = [_prepare(scene, frame, cam, points, None, settings) for cam in frame.cameras]
+            pend = [p for p in pend if isinstance(p, PendingImage)]
+            work += zip(pend, predict_checked(inner, [p.model_input() for p in pend]))
+    for p, o in work[:2]:  # compile the kernels before the clock runs
+        label_image(p, o, settings)
+    items = work * max(1, repeat)
+    rows = []
+    for k in threads:
+        with ThreadPoolExecutor(max_workers=k, thread_name_prefix="bench-finish") as pool:
+            t0, c0 = time.perf_counter(), time.process_time()
+            for _ in pool.map(lambda po: label_image(po[0], po[1], settings), items):
+                pass
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        rows.append((k, len(items) / wall, 1000.0 * cpu / len(items)))
+    return rows
+
+
+def _print_finish_scaling(rows: list[tuple[int, float, float]], caption: str) -> None:
+    base = rows[0][1] / rows[0][0]  # images/s per thread of the first (smallest) count
+    print(f"| {'finish threads':>14} | {'images/s':>8} | {'speedup':>7} | {'efficiency':>10} | {'CPU ms/image':>12} |")
+    print(f"|{'-' * 16}|{'-' * 10}|{'-' * 9}|{'-' * 12}|{'-' * 14}|")
+    for k, rate, cpu in rows:
+        print(f"| {k:>14} | {rate:>8.1f} | {rate / base:>6.2f}x | {100 * rate / (base * k):>9.1f}% | {cpu:>12.2f} |")
+    cores = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()) or 1
+    inside = [r for r in rows if 1 < r[0] <= cores]  # more threads than cores only share them
+    if inside:
+        k, rate, _ = inside[-1]
+        speedup = rate / base
+        serial = max(0.0, (k / speedup - 1.0) / (k - 1.0))  # Amdahl: speedup = 1 / (f + (1 - f) / k)
+        print(f"serial share (Amdahl, from {k} threads): {100 * serial:.1f} %, so at most {1 / max(serial, 1e-9):.0f}x")
+    print(caption + f"; {cores} CPU cores available")
+
+
 def _stage_pass(scene, frames, model, cfg):
     """Stages of one scene's ``frames``; returns (CPU seconds per stage, images, label rows)."""
     from labelgen.depth.base import predict_checked
@@ -411,6 +462,11 @@ def main() -> None:
         help="[output] label_long_side; comma-separated values are measured one after another (stage table)",
     )
     ap.add_argument("--one-core", action="store_true", help="one thread in every library (CPU per image on one core)")
+    ap.add_argument(
+        "--finish-scaling",
+        help="thread counts, e.g. 1,2,4,8: the finish pool alone (label_image in k threads, no model), images/s; "
+        "instead of the throughput runs",
+    )
     ap.add_argument("--depth-codec", default="png16", help="[output] depth_codec of every measurement (default png16)")
     args = ap.parse_args()
     if args.root and not Path(args.root).is_dir():
@@ -448,7 +504,7 @@ def main() -> None:
         )
     )
 
-    if not args.stages_only:
+    if not (args.stages_only or args.finish_scaling):
         n_m, s_m, c_m = model_only(model, inputs, args.repeat)
         n_p, s_p, c_p = full_pipeline(out, adapter, scenes, model, cfg, args.repeat, write=False)
         n_b, s_b, c_b = full_pipeline(out, adapter, scenes, model, cfg, args.repeat, write=True)
@@ -467,6 +523,23 @@ def main() -> None:
             print(
                 f"| {name:<38} | {n:>6} | {s:>8.2f} | {n / s:>8.1f} | {100 * (n / s) / base:>12.1f}% "
                 f"| {1000 * c / n:>17.1f} |"
+            )
+
+    if args.finish_scaling:
+        counts = sorted({int(x) for x in str(args.finish_scaling).split(",") if x.strip()})
+        for n in sides:
+            cfg_n = Config()
+            cfg_n.output.label_long_side = n
+            cfg_n.output.depth_codec = args.depth_codec
+            rows = finish_scaling(adapter, scenes, model, cfg_n, counts, args.repeat)
+            libs = (
+                "libraries one thread each (--one-core)" if args.one_core else "library thread pools at their defaults"
+            )
+            print()
+            _print_finish_scaling(
+                rows,
+                f"finish pool alone: label_image over {len(inputs)} images x {args.repeat}, labels at "
+                f"{_size(w, h, n)}, depth codec {args.depth_codec}, {libs}, wall-clock images/s",
             )
 
     if args.stages or args.stages_only:

@@ -32,6 +32,13 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
         ["--scenes", "1", "--samples", "2", "--width", "160", "--height", "96", "--per-image-ms", "5", "--repeat", "1"]
         + ["--stages", "--stage-repeat", "1", "--one-core", "--label-long-side", "0,64"],
     ),
+    "finish_scaling": (
+        "pipeline.py",
+        ["--width", "1600", "--height", "900", "--scenes", "1", "--samples", "4"]
+        + ["--finish-scaling", "1,2,4,8", "--one-core", "--repeat", "3", "--label-long-side", "0,518"],
+        ["--scenes", "1", "--samples", "2", "--width", "160", "--height", "96"]
+        + ["--finish-scaling", "1,2", "--one-core", "--repeat", "1", "--label-long-side", "0,64"],
+    ),
     "filter_quality": ("filter_quality.py", ["--workers", "2"], ["--quick"]),
     "reader": ("reader.py", ["--epochs", "5"], ["--scenes", "1", "--samples", "2", "--epochs", "1", "--workers", "0"]),
     "audit_scale": ("audit_scale.py", [], ["--rows", "240", "--rows-per-shard", "60"]),

@@ -23,6 +23,8 @@ from run_all import BENCHMARKS  # noqa: E402
 # filter_quality exits 1 when its quality targets are missed; at smoke size (54 images) the
 # per-pattern counts are too small for the targets to mean anything, so only a crash fails here.
 ALLOWED_EXIT = {"filter_quality": (0, 1)}
+# a line the table of a benchmark must print (beyond "a header and a row")
+EXPECT = {"finish_scaling": "| finish threads | images/s | speedup | efficiency | CPU ms/image |"}
 
 
 @pytest.mark.slow
@@ -38,6 +40,8 @@ def test_benchmark_smoke_run_prints_its_table(name):
     assert "Traceback" not in proc.stderr, proc.stderr[-4000:]
     lines = [line for line in proc.stdout.splitlines() if line.strip()]
     assert len(lines) >= 2, proc.stdout[-2000:]  # a header and at least one row
+    if name in EXPECT:
+        assert EXPECT[name] in proc.stdout, proc.stdout[-2000:]
 
 
 @pytest.mark.slow
@@ -54,6 +58,7 @@ def test_gpu_check_script_smoke_runs_on_the_cpu(tmp_path):
     for line in (
         "== finish-pool scaling",
         "LABELGEN_FINISH_THREADS=2",
+        "| finish threads | images/s | speedup | efficiency | CPU ms/image |",
         "CPU per image without the model",
         "model: onnx batch 2, outputs resized on the device",
         "model: onnx batch 2, outputs resized on the host",
