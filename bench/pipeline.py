@@ -415,6 +415,9 @@ def _print_stages(results: dict[int, tuple[dict[str, float], int, dict]], w: int
     row("**... / JPEG decode of this run**", [f"**{x / d:.2f}x**" for x, d in zip(totals, decode)])
     fit = [results[n][0]["metrics_fit"] for n in sides]
     row("... without the fit checks / JPEG decode", [f"{(x - f) / d:.2f}x" for x, f, d in zip(totals, fit, decode)])
+    metrics = [results[n][0]["metrics"] for n in sides]
+    # the floor the metrics' definitions do not set: every other stage at today's cost
+    row("... without any metrics / JPEG decode", [f"{(x - m) / d:.2f}x" for x, m, d in zip(totals, metrics, decode)])
     row("shard bytes / image (KiB)", [f"{results[n][2]['shard'] / 1024:.1f}" for n in sides])
     row(
         "  of which depth / lidar_depth blobs (KiB)",
