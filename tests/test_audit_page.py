@@ -92,6 +92,16 @@ def _wait(driver, script: str, timeout: float = 20.0):
     raise AssertionError(f"timed out waiting for: {script}")
 
 
+def _until(check, what: str, timeout: float = 20.0) -> None:
+    """Poll ``check()`` until it is true: a link changes ``location.hash`` and the page routes on the
+    ``hashchange`` event, which the browser dispatches after ``click()`` has returned."""
+    end = time.monotonic() + timeout
+    while not check():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for: {what}")
+        time.sleep(0.05)
+
+
 def _column(driver, key: str, table: str = "rows-table") -> list[str]:
     """The text of column ``key`` in the visible body rows of ``table``."""
     return driver.execute_script(
@@ -176,7 +186,7 @@ def test_following_a_rows_link_shows_its_pictures(browser, build, rows):
     i = next(k for k, r in enumerate(rows) if r["verdict"] == "rejected")
     browser.find_element(By.CSS_SELECTOR, f"#rows-table tr[data-index='{i}'] a.row-link").click()
     view = browser.find_element(By.ID, "row-view")
-    assert view.is_displayed()
+    _until(view.is_displayed, "the row view")
     assert browser.execute_script("return location.hash") == f"#row={i}"
     assert rows[i]["scene"] in view.text and rows[i]["camera"] in view.text
     kinds = _wait(
@@ -204,7 +214,7 @@ def test_following_a_rows_link_shows_its_pictures(browser, build, rows):
     assert "No pictures" in note and f"--scene {rows[j]['scene']}" in note and "labelgen inspect" in note
     assert browser.find_elements(By.CSS_SELECTOR, "#row-view img") == []
     browser.find_element(By.CSS_SELECTOR, "#row-view a.close").click()
-    assert not view.is_displayed()
+    _until(lambda: not view.is_displayed(), "the row view to close")
 
 
 def test_the_scene_view_lists_that_scenes_rows(browser, build, rows):
@@ -214,7 +224,7 @@ def test_the_scene_view_lists_that_scenes_rows(browser, build, rows):
     scene = rows[0]["scene"]
     browser.find_element(By.CSS_SELECTOR, "#rows-table tbody tr a.scene-link").click()
     view = browser.find_element(By.ID, "scene-view")
-    assert view.is_displayed() and scene in view.text
+    _until(lambda: view.is_displayed() and scene in view.text, f"the scene view of {scene}")
     mine = [k for k, r in enumerate(rows) if r["scene"] == scene]
     assert [int(i) for i in _column(browser, "#", "scene-rows")] == mine
     counts = {e.get_attribute("data-count"): int(e.text) for e in view.find_elements(By.CSS_SELECTOR, "td[data-count]")}
@@ -223,10 +233,10 @@ def test_the_scene_view_lists_that_scenes_rows(browser, build, rows):
     # the per-scene table of the page links to the same view
     _open(browser, build / "audit" / "index.html")
     browser.find_element(By.CSS_SELECTOR, "#per-scene ~ div a.scene-link").click()
-    assert browser.find_element(By.ID, "scene-view").is_displayed()
+    _until(browser.find_element(By.ID, "scene-view").is_displayed, "the scene view")
     # and a row of the scene view opens that row
     browser.find_element(By.CSS_SELECTOR, "#scene-rows a.row-link").click()
-    assert browser.find_element(By.ID, "row-view").is_displayed()
+    _until(browser.find_element(By.ID, "row-view").is_displayed, "the row view")
     assert not browser.find_element(By.ID, "scene-view").is_displayed()
 
 
