@@ -433,6 +433,14 @@ def _size(w: int, h: int, n: int) -> str:
     return f"{lw}x{lh}"
 
 
+def _config(label_long_side: int, depth_codec: str) -> Config:
+    """The default config with ``[output] label_long_side`` and ``depth_codec`` set (one per measurement)."""
+    cfg = Config()
+    cfg.output.label_long_side = label_long_side
+    cfg.output.depth_codec = depth_codec
+    return cfg
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", help="nuScenes-layout root (default: generate the demo world)")
@@ -489,9 +497,7 @@ def main() -> None:
 
     root, version, what = open_world(args)
     out = Path(tempfile.mkdtemp(prefix="bench-pipeline-out-"))
-    cfg = Config()
-    cfg.output.label_long_side = sides[0]
-    cfg.output.depth_codec = args.depth_codec
+    cfg = _config(sides[0], args.depth_codec)
     req = BuildRequest(dataset="nuscenes", root=str(root), out=str(out), model=args.model, version=version, config=cfg)
     adapter = open_adapter(req)
     scenes = select_scenes(adapter, None, None)
@@ -531,10 +537,7 @@ def main() -> None:
     if args.finish_scaling:
         counts = sorted({int(x) for x in str(args.finish_scaling).split(",") if x.strip()})
         for n in sides:
-            cfg_n = Config()
-            cfg_n.output.label_long_side = n
-            cfg_n.output.depth_codec = args.depth_codec
-            rows = finish_scaling(adapter, scenes, model, cfg_n, counts, args.repeat)
+            rows = finish_scaling(adapter, scenes, model, _config(n, args.depth_codec), counts, args.repeat)
             libs = (
                 "libraries one thread each (--one-core)" if args.one_core else "library thread pools at their defaults"
             )
@@ -548,10 +551,7 @@ def main() -> None:
     if args.stages or args.stages_only:
         results = {}
         for n in sides:
-            cfg_n = Config()
-            cfg_n.output.label_long_side = n
-            cfg_n.output.depth_codec = args.depth_codec
-            results[n] = stage_costs(adapter, scenes, model, cfg_n, out, args.stage_repeat)
+            results[n] = stage_costs(adapter, scenes, model, _config(n, args.depth_codec), out, args.stage_repeat)
         n_img = next(iter(results.values()))[1]
         inner = getattr(model, "inner", model).identity.get("backend")
         threads = "one core (--one-core)" if args.one_core else "library thread pools at their defaults"
