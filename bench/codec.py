@@ -15,7 +15,8 @@ pixels every codec stores, see ``labelgen.manifests.codec``):
 Codecs: those of ``output.depth_codec`` (png16, jpegls, jpegxl, log16, lerc, jpegxl-log), the ``lidar_depth``
 column's ``sparse-u16`` (``output.lidar_codec``: the occupied pixels only), plus reference
 variants that are not options: ``png16-cv2`` (the same PNG-16 as OpenCV writes it, which labelgen
-did before its own writer), ``png16-l6`` (zlib level 6, no RLE strategy), ``lerc-abs`` (LERC
+did before its own writer), ``png16-l6`` (zlib level 6, no RLE strategy), ``png16-d6``
+(labelgen's writer at libdeflate level 6 instead of 1), ``lerc-abs`` (LERC
 on metres with the png16 bound, max error 1/512 m), ``log16-jls`` (the log16 layout with a
 JPEG-LS payload instead of PNG), ``jpegxl-e3`` / ``jpegxl-e7`` (JPEG-XL lossless of the png16
 values at efforts 3 and 7), ``log-jls`` (the ``jpegxl-log`` values, ln depth in steps of ~2e-3,
@@ -25,6 +26,12 @@ JPEG-XL lossless at effort 2, at efforts 1 and 3).
     .venv/bin/python bench/codec.py                       # all sets, best of 3 per image
     .venv/bin/python bench/codec.py --root PATH/TO/nuscenes --repeat 5
     .venv/bin/python bench/codec.py --quick               # 320x180, 1 repeat (smoke run)
+    .venv/bin/python bench/codec.py --label-long-side 518 # the labels as stored at 518 px (518x291)
+
+``--label-long-side N`` measures every set as ``[output] label_long_side = N`` stores it: the dense
+labels through the pipeline's resampler (``labelgen.resample.resample_depth``: majority-valid
+footprint, nearest valid source pixel) and the LiDAR images through ``resample_sparse`` (nearest
+return per target pixel). The smooth set is made at full size first, then resampled.
 
 Without imagecodecs the codecs that need it are listed as skipped. A missing real sample skips
 the ``real`` set (said so).
@@ -118,6 +125,21 @@ def _png16_opencv(depth: np.ndarray, sparse: bool) -> bytes:
         return C.encode_depth(depth, "png16", sparse=sparse)
 
 
+def _png16_deflate(level: int) -> Encoder:
+    """``png16`` as labelgen writes it (Paeth rows, libdeflate) at another libdeflate level than 1."""
+
+    def enc(depth: np.ndarray, sparse: bool) -> bytes:
+        import imagecodecs
+
+        def deflate(rows: np.ndarray, **_: object) -> bytes:  # the writer asks for level 1
+            return imagecodecs.deflate_encode(rows, level=level)
+
+        with mock.patch.object(C, "_libdeflate", lambda: deflate):
+            return C.encode_depth(depth, "png16", sparse=sparse)
+
+    return enc
+
+
 def _log_jls(depth: np.ndarray, sparse: bool) -> bytes:
     """The ``jpegxl-log`` values (ln depth in steps of ``LOG_STEP``) with a JPEG-LS payload."""
     import imagecodecs
@@ -152,6 +174,7 @@ def codecs(names: list[str] | None) -> dict[str, tuple[Encoder, Decoder, bool]]:
         out[sparse] = (lambda d, s: C.encode_depth(d, sparse), lambda b: C.decode_depth(b, sparse), True)
     out["png16-cv2"] = (_png16_opencv, C.decode_depth_png16, True)
     out["png16-l6"] = (_png_l6, C.decode_depth_png16, True)
+    out["png16-d6"] = (_png16_deflate(6), C.decode_depth_png16, have_ic)
     out["lerc-abs"] = (_lerc_abs, _lerc_abs_decode, have_ic)
     out["log16-jls"] = (_log16_jls, _log16_jls_decode, have_ic)
     out["jpegxl-e3"] = (_jxl(3), lambda b: C.decode_depth(b, "jpegxl"), have_ic)
@@ -229,6 +252,23 @@ def smooth_set(labels: list[np.ndarray], low: tuple[int, int]) -> list[np.ndarra
 
 
 # -- measurement ------------------------------------------------------------------------------------
+def stored_at(maps: list[np.ndarray], long_side: int, sparse: bool) -> list[np.ndarray]:
+    """``maps`` as ``[output] label_long_side = long_side`` stores them (the pipeline's resamplers;
+    0 or a side at or above the image's: unchanged)."""
+    from labelgen.geometry import SparseDepth
+    from labelgen.resample import label_size, resample_depth, resample_sparse
+
+    out = []
+    for d in maps:
+        h, w = d.shape
+        size = label_size(w, h, long_side)
+        if sparse:
+            out.append(resample_sparse(SparseDepth.from_dense(d), *size).to_dense())
+        else:
+            out.append(resample_depth(d, *size))
+    return out
+
+
 def measure(maps: list[np.ndarray], enc: Encoder, dec: Decoder, repeat: int, sparse: bool) -> dict[str, float]:
     nbytes = pixels = 0
     t_enc = t_dec = 0.0
@@ -314,6 +354,12 @@ def main() -> int:
     ap.add_argument("--sets", nargs="*", default=["synthetic", "real", "smooth", "lidar"])
     ap.add_argument("--work", help="keep the synthetic world here (reused by later runs)")
     ap.add_argument("--quick", action="store_true", help="320x180 synthetic world, 2 images, 1 repeat")
+    ap.add_argument(
+        "--label-long-side",
+        type=int,
+        default=0,
+        help="measure the labels as [output] label_long_side = N stores them (0: full size)",
+    )
     args = ap.parse_args()
     if args.quick:
         args.width, args.height, args.images, args.repeat = 320, 180, 2, 1
@@ -333,21 +379,22 @@ def main() -> int:
         elif "real" in args.sets:
             print(f"\nreal: skipped (no nuScenes sample at {root!r}; pass --root or set LABELGEN_REAL_SAMPLES)")
     low = (518, round(518 * args.height / args.width)) if args.width > 518 else (args.width // 3, args.height // 3)
+    n = args.label_long_side
+    at = f", stored at long side {n}" if n else ""
+
+    def show(title: str, maps: list[np.ndarray], sparse: bool = False) -> None:
+        print_table(title + at, stored_at(maps, n, sparse) if n else maps, table, args.repeat, sparse)
+
     if "synthetic" in args.sets:
-        print_table("synthetic (sim model, aligned)", syn, table, args.repeat, False)
+        show("synthetic (sim model, aligned)", syn)
     if "real" in args.sets and real:
-        print_table("real nuScenes (tiny ONNX model, aligned)", real, table, args.repeat, False)
+        show("real nuScenes (tiny ONNX model, aligned)", real)
     if "smooth" in args.sets:
-        print_table(
-            f"smooth (synthetic labels at {low[0]}x{low[1]}, bicubic up)",
-            smooth_set(syn, low),
-            table,
-            args.repeat,
-            False,
-        )
+        show(f"smooth (synthetic labels at {low[0]}x{low[1]}, bicubic up)", smooth_set(syn, low))
     if "lidar" in args.sets:
-        maps = (syn_lidar + real_lidar)[: 2 * args.images]
-        print_table("lidar_depth (projected sparse LiDAR, synthetic + real)", maps, table, args.repeat, True)
+        show(
+            "lidar_depth (projected sparse LiDAR, synthetic + real)", (syn_lidar + real_lidar)[: 2 * args.images], True
+        )
     return 0
 
 

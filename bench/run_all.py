@@ -43,6 +43,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "reader": ("reader.py", ["--epochs", "5"], ["--scenes", "1", "--samples", "2", "--epochs", "1", "--workers", "0"]),
     "audit_scale": ("audit_scale.py", [], ["--rows", "240", "--rows-per-shard", "60"]),
     "codec": ("codec.py", [], ["--quick"]),
+    "codec_518": ("codec.py", ["--label-long-side", "518"], ["--quick", "--label-long-side", "160"]),
 }
 
 

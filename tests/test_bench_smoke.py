@@ -24,7 +24,10 @@ from run_all import BENCHMARKS  # noqa: E402
 # per-pattern counts are too small for the targets to mean anything, so only a crash fails here.
 ALLOWED_EXIT = {"filter_quality": (0, 1)}
 # a line the table of a benchmark must print (beyond "a header and a row")
-EXPECT = {"finish_scaling": "| finish threads | images/s | speedup | efficiency | CPU ms/image |"}
+EXPECT = {
+    "finish_scaling": "| finish threads | images/s | speedup | efficiency | CPU ms/image |",
+    "codec_518": "synthetic (sim model, aligned), stored at long side 160: 2 images 160x90,",
+}
 
 
 @pytest.mark.slow
