@@ -44,6 +44,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "audit_scale": ("audit_scale.py", [], ["--rows", "240", "--rows-per-shard", "60"]),
     "codec": ("codec.py", [], ["--quick"]),
     "codec_518": ("codec.py", ["--label-long-side", "518"], ["--quick", "--label-long-side", "160"]),
+    "image_metrics": ("image_metrics.py", [], ["--quick"]),
 }
 
 

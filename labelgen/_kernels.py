@@ -9,6 +9,9 @@ Public functions:
   (labelgen.manifests.codec's PNG writer), the latter quantising ``round(d * 256)`` on the way.
 * :func:`holdout_errors` -- ``abs_rel`` / ``delta1`` of a line on the held-out half of a split fit
   (labelgen.filters.metrics), with numpy's pairwise sum.
+* :func:`resize_area_u8` -- a grey uint8 image shrunk by area interpolation, bitwise what
+  ``cv2.resize(..., interpolation=cv2.INTER_AREA)`` gives, at about half its single-thread time
+  (the sharpness metric's resize to 512 px).
 
 The LiDAR kernel:
 
@@ -38,6 +41,7 @@ on first use and cached on disk (``cache=True``): the one-off compile takes a fe
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numba
@@ -50,6 +54,7 @@ __all__ = [
     "png16_paeth_rows",
     "png16_paeth_depth",
     "holdout_errors",
+    "resize_area_u8",
 ]
 
 
@@ -812,3 +817,130 @@ def holdout_errors(d, l, half, s, t):
     if m == 0:
         return np.nan, np.nan, 0
     return _pairwise_sum(rel, m) / m, inside / m, m
+
+
+# --------------------------------------------------------------------------------------------------
+# area resize of a grey image (labelgen.filters.metrics.sharpness)
+#
+# OpenCV's INTER_AREA reduction by a non-integer factor (resize.cpp, computeResizeAreaTab and
+# ResizeArea_Invoker), restated: for each axis a table of (source index, target index, weight)
+# entries, in target order; target pixel ``dx`` spans the source interval
+# ``[dx scale, (dx + 1) scale)`` and gets a partial left pixel, the whole pixels, a partial right
+# pixel, each weighted by its covered length / the cell width (float32 weights computed in double).
+# Each source row is reduced horizontally into ``buf`` (float32: ``0 + S[si] * a`` in table order),
+# and the rows of a target row are summed ``sum += beta * buf`` in table order; the target pixel is
+# ``saturate_cast<uchar>(sum)`` (round half to even, clamp). The kernel performs the same float32
+# operations in the same order (numba without fastmath neither contracts nor reassociates), so the
+# pixels are identical; it is faster because the horizontal reduction runs tap by tap over all target
+# pixels (one tight gather loop per tap) instead of scattering one table entry at a time, and a
+# source row on a boundary between two target rows is reduced once, not twice. Padding taps (weight
+# 0) give every target pixel the same tap count; ``x + S * 0 = x`` exactly. Integer factors on both
+# axes take OpenCV's other (integer-arithmetic) path, so the wrapper leaves those to OpenCV.
+
+
+@functools.lru_cache(maxsize=64)
+def _area_table(n_src: int, n_dst: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """OpenCV's ``computeResizeAreaTab`` for a reduction ``n_src -> n_dst``: (source, target, weight)
+    arrays in table order (int64, int64, float32)."""
+    scale = 1.0 / (n_dst / n_src)  # as OpenCV: scale = 1 / inv_scale, inv_scale = dsize / ssize
+    src: list[int] = []
+    dst: list[int] = []
+    wts: list[float] = []
+    for dx in range(n_dst):
+        fsx1 = dx * scale
+        fsx2 = fsx1 + scale
+        cell = min(scale, n_src - fsx1)
+        sx2 = min(math.floor(fsx2), n_src - 1)
+        sx1 = min(math.ceil(fsx1), sx2)
+        if sx1 - fsx1 > 1e-3:
+            src.append(sx1 - 1)
+            dst.append(dx)
+            wts.append((sx1 - fsx1) / cell)
+        for sx in range(sx1, sx2):
+            src.append(sx)
+            dst.append(dx)
+            wts.append(1.0 / cell)
+        if fsx2 - sx2 > 1e-3:
+            src.append(sx2)
+            dst.append(dx)
+            wts.append(min(min(fsx2 - sx2, 1.0), cell) / cell)
+    out = (np.array(src, np.int64), np.array(dst, np.int64), np.array(wts, np.float64).astype(np.float32))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _area_taps(n_src: int, n_dst: int) -> tuple[np.ndarray, np.ndarray]:
+    """The horizontal table as (taps, n_dst) source indices (int32) and weights (float32), tap ``k``
+    of every target pixel in table order; missing taps weigh 0 (and read the pixel's first source)."""
+    src, dst, wts = _area_table(n_src, n_dst)
+    count = np.bincount(dst, minlength=n_dst)
+    first = np.concatenate([[0], np.cumsum(count)[:-1]])
+    taps = int(count.max())
+    idx = np.empty((taps, n_dst), np.int32)
+    w = np.zeros((taps, n_dst), np.float32)
+    for k in range(taps):
+        has = count > k
+        pos = np.where(has, first + k, first)
+        idx[k] = src[pos]
+        w[k] = np.where(has, wts[pos], np.float32(0.0))
+    idx.setflags(write=False)
+    w.setflags(write=False)
+    return idx, w
+
+
+@numba.njit(cache=True, nogil=True)
+def _resize_area_rows(g, xs, xw, ys, yd, yw, out):  # pragma: no cover - compiled
+    width = g.shape[1]
+    out_w = out.shape[1]
+    taps = xs.shape[0]
+    row_f = np.empty(width, np.float32)
+    buf = np.empty(out_w, np.float32)
+    acc = np.zeros(out_w, np.float32)
+    prev = yd[0]
+    last = -1
+    for j in range(ys.size):
+        sy = ys[j]
+        if sy != last:  # a boundary row comes twice in a row of the table: reduce it once
+            row = g[sy]
+            for i in range(width):
+                row_f[i] = row[i]
+            for dx in range(out_w):
+                buf[dx] = row_f[xs[0, dx]] * xw[0, dx]  # = 0 + S * a
+            for k in range(1, taps):
+                for dx in range(out_w):
+                    buf[dx] += row_f[xs[k, dx]] * xw[k, dx]
+            last = sy
+        beta = yw[j]
+        dy = yd[j]
+        if dy != prev:
+            for dx in range(out_w):
+                out[prev, dx] = min(255.0, max(0.0, np.rint(acc[dx])))
+                acc[dx] = beta * buf[dx]
+            prev = dy
+        else:
+            for dx in range(out_w):
+                acc[dx] += beta * buf[dx]
+    for dx in range(out_w):
+        out[prev, dx] = min(255.0, max(0.0, np.rint(acc[dx])))
+
+
+def resize_area_u8(grey: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W) uint8 -> (height, width) uint8 by area interpolation: bitwise
+    ``cv2.resize(grey, (width, height), interpolation=cv2.INTER_AREA)`` (see the section comment).
+    A reduction on both axes by a factor that is not an integer on both is computed here; anything
+    else (an enlargement on either axis, integer factors on both) is handed to OpenCV."""
+    import cv2
+
+    g = np.ascontiguousarray(grey, dtype=np.uint8)
+    h0, w0 = g.shape
+    sx, sy = 1.0 / (width / w0), 1.0 / (height / h0)  # OpenCV's scale_x, scale_y, to the last bit
+    integer = abs(sx - round(sx)) < np.finfo(float).eps and abs(sy - round(sy)) < np.finfo(float).eps
+    if sx < 1.0 or sy < 1.0 or integer:
+        return cv2.resize(g, (width, height), interpolation=cv2.INTER_AREA)
+    ys, yd, yw = _area_table(h0, height)
+    xs, xw = _area_taps(w0, width)
+    out = np.empty((height, width), np.uint8)
+    _resize_area_rows(g, xs, xw, ys, yd, yw, out)
+    return out

@@ -27,6 +27,7 @@ ALLOWED_EXIT = {"filter_quality": (0, 1)}
 EXPECT = {
     "finish_scaling": "| finish threads | images/s | speedup | efficiency | CPU ms/image |",
     "codec_518": "synthetic (sim model, aligned), stored at long side 160: 2 images 160x90,",
+    "image_metrics": "| nuScenes | 1600x900 |",
 }
 
 

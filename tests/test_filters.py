@@ -130,6 +130,58 @@ def test_sharpness_is_laplacian_variance_at_512_px_and_drops_with_blur():
     assert M.sharpness(cv2.blur(img, (15, 1))) < 0.1 * M.sharpness(img)
 
 
+# Image sizes of the five datasets (nuScenes, KITTI, Waymo front / side, DDAD, OpenScene), odd sizes,
+# an integer factor on one axis only (OpenCV's general path), integer factors on both (OpenCV's own
+# path, handed to it) and an enlargement on one axis (handed to OpenCV).
+AREA_CASES = [
+    ((900, 1600), (288, 512)),
+    ((375, 1242), (155, 512)),
+    ((1280, 1920), (341, 512)),
+    ((886, 1920), (236, 512)),
+    ((1216, 1936), (322, 512)),
+    ((1080, 1920), (288, 512)),
+    ((901, 1601), (288, 512)),
+    ((37, 1531), (13, 512)),
+    ((300, 1536), (100, 512)),
+    ((900, 1536), (288, 512)),
+    ((1, 700), (1, 512)),
+    ((1024, 2048), (256, 512)),
+    ((100, 1600), (200, 512)),
+]
+
+
+@pytest.mark.parametrize(("src", "dst"), AREA_CASES)
+def test_resize_area_is_bitwise_opencv_inter_area(src, dst) -> None:
+    from labelgen._kernels import resize_area_u8
+
+    rng = np.random.default_rng(src[0] * 7 + src[1])
+    noise = rng.integers(0, 256, src, dtype=np.uint8)
+    # hard edges of 0 and 255: the sums that round exactly at x.5 and clip at both ends
+    edges = ((rng.random(src) < 0.5) * 255).astype(np.uint8)
+    ramp = (np.add.outer(np.arange(src[0]), np.arange(src[1])) % 256).astype(np.uint8)
+    for g in (noise, edges, ramp, np.full(src, 255, np.uint8)):
+        want = cv2.resize(g, dst[::-1], interpolation=cv2.INTER_AREA)
+        got = resize_area_u8(g, dst[1], dst[0])
+        assert got.dtype == np.uint8 and got.shape == dst
+        np.testing.assert_array_equal(got, want)
+
+
+def test_sharpness_equals_the_opencv_definition_on_real_camera_images() -> None:
+    """``sharpness`` with the compiled resize gives the same float as cv2's grey -> INTER_AREA ->
+    Laplacian -> var on real images of every sample set beside the checkout (skipped without them)."""
+    real = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
+    paths = sorted(real.glob("*/**/*.jpg")) + sorted(real.glob("kitti_raw/**/image_02/data/*.png"))[:2]
+    if not paths:
+        pytest.skip(f"no real sample images under {real}")
+    for p in paths:
+        rgb = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
+        g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        h, w = g.shape
+        small = cv2.resize(g, (512, max(1, round(h * 512 / w))), interpolation=cv2.INTER_AREA)
+        want = float(cv2.Laplacian(small.astype(np.float64), cv2.CV_64F).var())
+        assert M.sharpness(rgb) == want, p
+
+
 # --------------------------------------------------------------------------------------------------
 # rules and patterns, table-driven
 

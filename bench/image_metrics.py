@@ -1,0 +1,87 @@
+"""Benchmark: the image metrics' resize (sharpness's area reduction to 512 px), OpenCV vs labelgen.
+
+Usage::
+
+    .venv/bin/python bench/image_metrics.py [--repeat 50] [--quick]
+
+For the camera sizes of the five datasets, one core (OpenCV limited to one thread, as
+``bench/pipeline.py --one-core``), on a random grey image of that size:
+
+* ``cv2.resize INTER_AREA``: the reference, what ``sharpness`` called before;
+* ``resize_area_u8``: labelgen's compiled kernel (``labelgen/_kernels.py``), what it calls now;
+* ``sharpness`` as a whole (grey -> resize -> Laplacian -> variance), with each resize.
+
+Every row first checks that the kernel's pixels are identical to OpenCV's and that the two sharpness
+values are the same float; a mismatch stops the run. Medians of ``--repeat`` calls after a warm-up
+(the warm-up compiles or loads the kernel). ``--quick``: 3 repeats (the CI smoke run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import cv2
+import numpy as np
+
+from labelgen._kernels import resize_area_u8
+from labelgen.filters import metrics as M
+
+SIZES = [  # (name, width, height)
+    ("nuScenes", 1600, 900),
+    ("KITTI", 1242, 375),
+    ("Waymo front", 1920, 1280),
+    ("Waymo side", 1920, 886),
+    ("DDAD", 1936, 1216),
+    ("OpenScene", 1920, 1080),
+]
+
+
+def _median_ms(fn, repeat: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def _sharpness_cv2(image: np.ndarray) -> float:
+    g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    h, w = g.shape
+    g = cv2.resize(g, (M.REFERENCE_WIDTH, max(1, round(h * M.REFERENCE_WIDTH / w))), interpolation=cv2.INTER_AREA)
+    return float(cv2.Laplacian(g.astype(np.float64), cv2.CV_64F).var())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=50)
+    ap.add_argument("--quick", action="store_true", help="3 repeats (smoke run)")
+    args = ap.parse_args()
+    repeat = 3 if args.quick else args.repeat
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(0)
+    print(f"one core, medians of {repeat} calls, ms per image")
+    print("| camera | size | cv2 INTER_AREA | resize_area_u8 | speedup | sharpness, cv2 | sharpness, now |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for name, w, h in SIZES:
+        image = cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), (0, 0), 1.0)
+        g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        size = (M.REFERENCE_WIDTH, max(1, round(h * M.REFERENCE_WIDTH / w)))
+        want = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
+        if not np.array_equal(resize_area_u8(g, *size), want):
+            raise SystemExit(f"{name} {w}x{h}: resize_area_u8 differs from cv2.INTER_AREA")
+        if M.sharpness(image) != _sharpness_cv2(image):
+            raise SystemExit(f"{name} {w}x{h}: sharpness differs from the OpenCV definition")
+        ref = _median_ms(lambda g=g, size=size: cv2.resize(g, size, interpolation=cv2.INTER_AREA), repeat)
+        now = _median_ms(lambda g=g, size=size: resize_area_u8(g, *size), repeat)
+        s_ref = _median_ms(lambda image=image: _sharpness_cv2(image), repeat)
+        s_now = _median_ms(lambda image=image: M.sharpness(image), repeat)
+        print(f"| {name} | {w}x{h} | {ref:.2f} | {now:.2f} | {ref / now:.2f}x | {s_ref:.2f} | {s_now:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
