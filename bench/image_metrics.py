@@ -12,8 +12,9 @@ For the camera sizes of the five datasets, one core (OpenCV limited to one threa
 * ``sharpness`` as a whole (grey -> resize -> Laplacian -> variance), with each resize.
 
 Every row first checks that the kernel's pixels are identical to OpenCV's and that the two sharpness
-values are the same float; a mismatch stops the run. Medians of ``--repeat`` calls after a warm-up
-(the warm-up compiles or loads the kernel). ``--quick``: 3 repeats (the CI smoke run).
+values are the same float; a mismatch stops the run. Medians of ``--repeat`` rounds after a warm-up
+(the warm-up compiles or loads the kernel); each round calls the four in turn, so a slow spell of a
+shared machine slows all four alike. ``--quick``: 3 rounds (the CI smoke run).
 """
 
 from __future__ import annotations
@@ -38,14 +39,18 @@ SIZES = [  # (name, width, height)
 ]
 
 
-def _median_ms(fn, repeat: int) -> float:
-    fn()
-    times = []
+def _medians_ms(fns, repeat: int) -> list[float]:
+    """Median ms of each function over ``repeat`` rounds, the functions called in turn within a
+    round (so a slow spell of the shared machine hits all of them alike)."""
+    for fn in fns:
+        fn()  # warm-up: compile or load the kernel, fill the table caches
+    times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+        for fn, out in zip(fns, times):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+    return [1e3 * statistics.median(t) for t in times]
 
 
 def _sharpness_cv2(image: np.ndarray) -> float:
@@ -63,7 +68,7 @@ def main() -> int:
     repeat = 3 if args.quick else args.repeat
     cv2.setNumThreads(1)
     rng = np.random.default_rng(0)
-    print(f"one core, medians of {repeat} calls, ms per image")
+    print(f"one core, medians of {repeat} interleaved rounds, ms per image")
     print("| camera | size | cv2 INTER_AREA | resize_area_u8 | speedup | sharpness, cv2 | sharpness, now |")
     print("|---|---|---:|---:|---:|---:|---:|")
     for name, w, h in SIZES:
@@ -75,10 +80,15 @@ def main() -> int:
             raise SystemExit(f"{name} {w}x{h}: resize_area_u8 differs from cv2.INTER_AREA")
         if M.sharpness(image) != _sharpness_cv2(image):
             raise SystemExit(f"{name} {w}x{h}: sharpness differs from the OpenCV definition")
-        ref = _median_ms(lambda g=g, size=size: cv2.resize(g, size, interpolation=cv2.INTER_AREA), repeat)
-        now = _median_ms(lambda g=g, size=size: resize_area_u8(g, *size), repeat)
-        s_ref = _median_ms(lambda image=image: _sharpness_cv2(image), repeat)
-        s_now = _median_ms(lambda image=image: M.sharpness(image), repeat)
+        ref, now, s_ref, s_now = _medians_ms(
+            [
+                lambda g=g, size=size: cv2.resize(g, size, interpolation=cv2.INTER_AREA),
+                lambda g=g, size=size: resize_area_u8(g, *size),
+                lambda image=image: _sharpness_cv2(image),
+                lambda image=image: M.sharpness(image),
+            ],
+            repeat,
+        )
         print(f"| {name} | {w}x{h} | {ref:.2f} | {now:.2f} | {ref / now:.2f}x | {s_ref:.2f} | {s_now:.2f} |")
     return 0
 
