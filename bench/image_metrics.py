@@ -28,6 +28,7 @@ import numpy as np
 
 from labelgen._kernels import resize_area_u8
 from labelgen.filters import metrics as M
+from labelgen.synthetic.selfcheck import sharpness_reference
 
 SIZES = [  # (name, width, height)
     ("nuScenes", 1600, 900),
@@ -53,13 +54,6 @@ def _medians_ms(fns, repeat: int) -> list[float]:
     return [1e3 * statistics.median(t) for t in times]
 
 
-def _sharpness_cv2(image: np.ndarray) -> float:
-    g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    h, w = g.shape
-    g = cv2.resize(g, (M.REFERENCE_WIDTH, max(1, round(h * M.REFERENCE_WIDTH / w))), interpolation=cv2.INTER_AREA)
-    return float(cv2.Laplacian(g.astype(np.float64), cv2.CV_64F).var())
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=50)
@@ -78,13 +72,13 @@ def main() -> int:
         want = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
         if not np.array_equal(resize_area_u8(g, *size), want):
             raise SystemExit(f"{name} {w}x{h}: resize_area_u8 differs from cv2.INTER_AREA")
-        if M.sharpness(image) != _sharpness_cv2(image):
+        if M.sharpness(image) != sharpness_reference(image):
             raise SystemExit(f"{name} {w}x{h}: sharpness differs from the OpenCV definition")
         ref, now, s_ref, s_now = _medians_ms(
             [
                 lambda g=g, size=size: cv2.resize(g, size, interpolation=cv2.INTER_AREA),
                 lambda g=g, size=size: resize_area_u8(g, *size),
-                lambda image=image: _sharpness_cv2(image),
+                lambda image=image: sharpness_reference(image),
                 lambda image=image: M.sharpness(image),
             ],
             repeat,

@@ -169,17 +169,15 @@ def test_resize_area_is_bitwise_opencv_inter_area(src, dst) -> None:
 def test_sharpness_equals_the_opencv_definition_on_real_camera_images() -> None:
     """``sharpness`` with the compiled resize gives the same float as cv2's grey -> INTER_AREA ->
     Laplacian -> var on real images of every sample set beside the checkout (skipped without them)."""
+    from labelgen.synthetic.selfcheck import sharpness_reference
+
     real = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
     paths = sorted(real.glob("*/**/*.jpg")) + sorted(real.glob("kitti_raw/**/image_02/data/*.png"))[:2]
     if not paths:
         pytest.skip(f"no real sample images under {real}")
     for p in paths:
         rgb = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
-        g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        h, w = g.shape
-        small = cv2.resize(g, (512, max(1, round(h * 512 / w))), interpolation=cv2.INTER_AREA)
-        want = float(cv2.Laplacian(small.astype(np.float64), cv2.CV_64F).var())
-        assert M.sharpness(rgb) == want, p
+        assert M.sharpness(rgb) == sharpness_reference(rgb), p
 
 
 # --------------------------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """Independent reference metrics used to check that the synthetic world behaves as designed.
 
-Public: :func:`roe_reference`, :func:`image_metrics`, :data:`DVGT_NUSCENES_THRESHOLDS`,
-:func:`failed_rules`.
+Public: :func:`roe_reference`, :func:`image_metrics`, :func:`sharpness_reference`,
+:data:`DVGT_NUSCENES_THRESHOLDS`, :func:`failed_rules`.
 
 These are deliberately simple, slow-but-exact re-implementations (the ROE optimum by exhaustive
 search over the optimum's vertices, numpy only) so that the generator's tests and benchmark do not
@@ -13,7 +13,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["roe_reference", "image_metrics", "DVGT_NUSCENES_THRESHOLDS", "failed_rules"]
+__all__ = ["roe_reference", "image_metrics", "sharpness_reference", "DVGT_NUSCENES_THRESHOLDS", "failed_rules"]
 
 # DVGT's nuScenes defaults (reject when outside).
 DVGT_NUSCENES_THRESHOLDS = {
@@ -110,10 +110,19 @@ def image_metrics(
     else:
         out.update(scale=float("nan"), shift=float("nan"), abs_rel=float("nan"), delta1=float("nan"))
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    small = cv2.resize(gray, (512, max(1, round(h * 512 / w))), interpolation=cv2.INTER_AREA)
-    out["sharpness"] = float(cv2.Laplacian(small.astype(np.float64), cv2.CV_64F).var())
+    out["sharpness"] = sharpness_reference(rgb)
     out["exposure"] = float(np.mean((gray <= 5) | (gray >= 250)))
     return out
+
+
+def sharpness_reference(rgb: np.ndarray) -> float:
+    """The sharpness metric with OpenCV alone: the variance of the 3x3 Laplacian of the grey image
+    reduced to 512 px width by ``cv2.INTER_AREA`` (``labelgen.filters.metrics.sharpness`` computes the
+    resize with its own kernel)."""
+    gray = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
+    h, w = gray.shape
+    small = cv2.resize(gray, (512, max(1, round(h * 512 / w))), interpolation=cv2.INTER_AREA)
+    return float(cv2.Laplacian(small.astype(np.float64), cv2.CV_64F).var())
 
 
 def failed_rules(m: dict, th: dict = DVGT_NUSCENES_THRESHOLDS) -> list[str]:
